@@ -1,0 +1,248 @@
+"""The small transport interface every backend implements.
+
+A transport moves opaque frames (see :mod:`bus.codec`) on four channels.
+Semantics shared by all backends:
+
+* ``recv`` returns only frames of channels in ``subscribe``, including
+  frames this endpoint sent itself on such a channel (Zenoh, CAN and the
+  in-process hub all behave so; the processes of the loop never subscribe
+  to a channel they send on).
+* Delivery is best effort and in order per sender on loopback; nothing
+  is retried above the backend.
+* ``open`` is idempotent; ``close`` is idempotent and safe before ``open``;
+  a closed transport cannot be reopened.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import importlib
+import math
+import threading
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from bus.errors import TransportClosed, TransportConfigError
+from bus.settings import CanSettings, InprocSettings, ZenohSettings
+
+if TYPE_CHECKING:
+    from bus.settings import TransportSettings
+
+__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout"]
+
+
+class Channel(enum.Enum):
+    """Logical channel of a frame."""
+
+    MEAS = "meas"
+    ACT = "act"
+    TELE = "tele"
+    END = "end"
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One received frame.
+
+    Parameters
+    ----------
+    channel : Channel
+        Channel it arrived on.
+    data : bytes
+        The frame.
+    recv_ns : int
+        ``time.time_ns()`` at receipt [ns since the epoch].
+    """
+
+    channel: Channel
+    data: bytes
+    recv_ns: int
+
+
+def check_timeout(timeout: float) -> float:
+    """Validate a receive timeout.
+
+    Parameters
+    ----------
+    timeout : float
+        Seconds, finite and >= 0.
+
+    Returns
+    -------
+    float
+        ``timeout`` as a float.
+    """
+    timeout = float(timeout)
+    if not (timeout >= 0.0 and math.isfinite(timeout)):
+        raise ValueError(f"timeout must be finite and >= 0 s, got {timeout!r}")
+    return timeout
+
+
+class Transport(abc.ABC):
+    """Base class: state handling and context management.
+
+    Subclasses implement :meth:`_open`, :meth:`_close`, :meth:`_send` and
+    :meth:`_recv`; the public methods add the state checks.
+
+    Parameters
+    ----------
+    run_id : str
+        Run this endpoint belongs to.
+    subscribe : frozenset of Channel
+        Channels :meth:`recv` returns.
+    """
+
+    def __init__(self, run_id: str, subscribe: frozenset[Channel]) -> None:
+        if not isinstance(run_id, str) or not run_id:
+            raise TransportConfigError("run_id: must be a non-empty string")
+        subscribe = frozenset(subscribe)
+        if not all(isinstance(c, Channel) for c in subscribe):
+            raise TransportConfigError("subscribe: must contain only Channel members")
+        self.run_id = run_id
+        self.subscribe = subscribe
+        self._state = "new"  # new -> open -> closed
+        self._lock = threading.Lock()
+
+    @property
+    def is_open(self) -> bool:
+        """True between a successful :meth:`open` and :meth:`close`."""
+        return self._state == "open"
+
+    def open(self) -> "Transport":
+        """Open the endpoint (idempotent).
+
+        Returns
+        -------
+        Transport
+            ``self``.
+
+        Raises
+        ------
+        TransportClosed
+            If the transport was closed already.
+        TransportError
+            If the backend cannot open.
+        """
+        with self._lock:
+            if self._state == "open":
+                return self
+            if self._state == "closed":
+                raise TransportClosed(f"{type(self).__name__} was closed; open a new one")
+            try:
+                self._open()
+            except BaseException:
+                # Release whatever was half-built; the transport stays "new".
+                self._close()
+                raise
+            self._state = "open"
+        return self
+
+    def close(self) -> None:
+        """Close the endpoint; safe to call twice and before :meth:`open`."""
+        with self._lock:
+            if self._state == "closed":
+                return
+            was_open = self._state == "open"
+            self._state = "closed"
+        if was_open:
+            self._close()
+
+    def send(self, channel: Channel, data: bytes | bytearray | memoryview) -> None:
+        """Send one frame.
+
+        Parameters
+        ----------
+        channel : Channel
+            Destination channel.
+        data : bytes, bytearray or memoryview
+            The frame (copied before return, so a reused buffer is fine).
+
+        Raises
+        ------
+        TransportClosed
+            If not open.
+        """
+        if self._state != "open":
+            raise TransportClosed(f"send on a {self._state} {type(self).__name__}")
+        self._send(channel, data)
+
+    def recv(self, timeout: float) -> Received | None:
+        """Receive the next frame of a subscribed channel.
+
+        Parameters
+        ----------
+        timeout : float
+            Longest wait [s], >= 0 (0 polls).
+
+        Returns
+        -------
+        Received or None
+            The frame, or None when ``timeout`` passed without one.
+
+        Raises
+        ------
+        TransportClosed
+            If not open.
+        """
+        timeout = check_timeout(timeout)
+        if self._state != "open":
+            raise TransportClosed(f"recv on a {self._state} {type(self).__name__}")
+        return self._recv(timeout)
+
+    def __enter__(self) -> "Transport":
+        return self.open()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @abc.abstractmethod
+    def _open(self) -> None:
+        """Acquire backend resources (may be followed by :meth:`_close` on failure)."""
+
+    @abc.abstractmethod
+    def _close(self) -> None:
+        """Release backend resources; must tolerate a partial :meth:`_open`."""
+
+    @abc.abstractmethod
+    def _send(self, channel: Channel, data: bytes | bytearray | memoryview) -> None:
+        """Backend send."""
+
+    @abc.abstractmethod
+    def _recv(self, timeout: float) -> Received | None:
+        """Backend receive."""
+
+
+# Settings type -> (module, class); the module is imported only when chosen.
+_BACKENDS = (
+    (InprocSettings, "bus.inproc", "InprocTransport"),
+    (ZenohSettings, "bus.zenoh_transport", "ZenohTransport"),
+    (CanSettings, "bus.can_transport", "CanTransport"),
+)
+
+
+def open_transport(
+    settings: "TransportSettings", run_id: str, subscribe: frozenset[Channel]
+) -> Transport:
+    """Build (but do not open) the transport chosen by the settings type.
+
+    Parameters
+    ----------
+    settings : InprocSettings, ZenohSettings or CanSettings
+        Backend settings.
+    run_id : str
+        Run identifier (part of keys / hub name; frames also carry its tag).
+    subscribe : frozenset of Channel
+        Channels to receive.
+
+    Returns
+    -------
+    Transport
+        A transport in the "new" state; use it as a context manager or call
+        :meth:`Transport.open`.
+    """
+    for settings_type, module_name, class_name in _BACKENDS:
+        if isinstance(settings, settings_type):
+            module = importlib.import_module(module_name)
+            return getattr(module, class_name)(settings, run_id, subscribe)
+    raise TransportConfigError(f"settings: unsupported type {type(settings).__name__}")

@@ -1,0 +1,5 @@
+import sys
+
+from dstr.cli import main
+
+sys.exit(main())

@@ -1,0 +1,135 @@
+"""The `dstr` command line (names fixed by DESIGN.md).
+
+Exit codes: 0 success, 1 the run failed (diverged, peer lost, replay
+mismatch), 2 bad input (config, arguments), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Callable
+
+from dstr.config import ConfigError
+
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_INTERRUPTED", "emit"]
+
+EXIT_OK = 0
+EXIT_FAIL = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def emit(obj: dict, as_json: bool, human: Callable[[], str]) -> None:
+    """Print one JSON object on stdout (human text to stderr), or the human text on stdout."""
+    if as_json:
+        text = human()
+        if text:
+            print(text, file=sys.stderr)
+        print(json.dumps(obj, allow_nan=False))
+    else:
+        print(human())
+
+
+def _seconds_list(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated seconds, got {text!r}") from None
+    if not vals:
+        raise argparse.ArgumentTypeError("empty list")
+    return vals
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dstr", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    c = sub.add_parser("continuous", help="integrate the seed's continuous 7-state closed loop")
+    c.add_argument("--config", default=None, help="TOML config (default configs/default.toml)")
+    c.add_argument("--method", choices=("rk4", "ivp"), default="rk4")
+    c.add_argument("--csv", default=None, help="write every sample in the seed's CSV format")
+    c.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    s = sub.add_parser("sweep", help="sweep sample period h and latency tau in process")
+    s.add_argument("--config", default=None)
+    s.add_argument("--h", type=_seconds_list, default=None, help="comma-separated sample periods (s)")
+    s.add_argument("--tau", type=_seconds_list, default=None, help="comma-separated latencies (s)")
+    s.add_argument("--duration", type=float, default=None)
+    s.add_argument("--out", default=None, help="output directory (default [sweep].out)")
+    s.add_argument("--json", dest="json_path", default=None, help="write the JSON result to this path ('-' = stdout)")
+    s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument("--no-boundaries", action="store_true", help="skip the stability-boundary bisections")
+
+    r = sub.add_parser("run", help="run the controller and plant as separate processes over a bus")
+    r.add_argument("--config", default=None)
+    r.add_argument("--transport", choices=("zenoh", "can", "inproc"), default=None)
+    r.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
+    r.add_argument("--h", type=float, default=None)
+    r.add_argument("--tau", type=float, default=None)
+    r.add_argument("--duration", type=float, default=None)
+    r.add_argument("--log", default=None, help="MCAP log path (default logs/<run_id>.mcap)")
+    r.add_argument("--no-log", action="store_true", help="do not record an MCAP log")
+    r.add_argument("--json", action="store_true")
+
+    for name, helptext in (("plant", "plant-simulator process"), ("controller", "controller process"),
+                           ("record", "MCAP recorder process")):
+        q = sub.add_parser(name, help=f"{helptext} (started by `dstr run`)")
+        q.add_argument("--config", required=True, help="effective config (JSON written by the launcher)")
+        q.add_argument("--run-id", required=True)
+        q.add_argument("--endpoints", default=None, help="JSON transport endpoints chosen by the launcher")
+        q.add_argument("--out", default=None, help="result JSON path")
+        if name == "record":
+            q.add_argument("--log", required=True)
+
+    rp = sub.add_parser("report", help="summarise an MCAP log")
+    rp.add_argument("log")
+    rp.add_argument("--csv", default=None)
+    rp.add_argument("--plots", default=None)
+    rp.add_argument("--json", action="store_true")
+
+    rl = sub.add_parser("replay", help="replay an MCAP log through a fresh controller, bit for bit")
+    rl.add_argument("log")
+    rl.add_argument("--json", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "continuous":
+            from dstr.cmd_continuous import cmd_continuous
+
+            return cmd_continuous(args)
+        if args.command == "sweep":
+            from dstr.cmd_sweep import cmd_sweep
+
+            return cmd_sweep(args)
+        if args.command == "run":
+            from dstr.launcher import cmd_run
+
+            return cmd_run(args)
+        if args.command in ("plant", "controller", "record"):
+            from dstr.processes import cmd_process
+
+            return cmd_process(args)
+        if args.command == "report":
+            from dstr.report import cmd_report
+
+            return cmd_report(args)
+        if args.command == "replay":
+            from dstr.replay import cmd_replay
+
+            return cmd_replay(args)
+    except ConfigError as exc:
+        print(f"dstr: config error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("dstr: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    raise AssertionError(args.command)  # pragma: no cover
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

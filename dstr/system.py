@@ -1,0 +1,103 @@
+"""Composition root: build the regulator, the plant and the analysis quantities from a config.
+
+Only this package (``dstr``) holds both sides of the loop; the controller is
+built from the design quantities alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.command import Command
+from controller.design import STRDesign
+from controller.kernel import DirectSTR
+from dstr.analysis import theta_star
+from dstr.config import Config, command_from_config
+from plant_sim.exact import ExactPlant
+from plant_sim.plant import Plant
+
+__all__ = ["System", "build_system", "n_samples"]
+
+
+def n_samples(duration: float, h: float) -> int:
+    """N = round(T / h): samples run k = 0..N."""
+    return int(round(duration / h))
+
+
+@dataclass(frozen=True)
+class System:
+    """Everything a run needs, derived once from a :class:`Config`.
+
+    Attributes
+    ----------
+    design : STRDesign
+        The controller's design (no plant coefficients inside).
+    plant : Plant
+        The plant (simulator side only).
+    command : Command
+        r(t).
+    theta_star : ndarray
+        Validation-only ideal gains.
+    Ginv : ndarray
+        Gamma^-1 (for V).
+    """
+
+    cfg: Config
+    design: STRDesign
+    plant: Plant
+    command: Command
+    theta_star: np.ndarray
+    Ginv: np.ndarray
+
+    @property
+    def absb(self) -> float:
+        return abs(self.plant.b)
+
+    @property
+    def h(self) -> float:
+        return self.cfg.simulation.h
+
+    @property
+    def tau(self) -> float:
+        return self.cfg.simulation.tau
+
+    @property
+    def N(self) -> int:
+        return n_samples(self.cfg.simulation.duration, self.cfg.simulation.h)
+
+    def controller(self, h: float | None = None) -> DirectSTR:
+        """A fresh fixed-step regulator at sample period ``h`` (default: config)."""
+        a = self.cfg.adaptation
+        return DirectSTR(self.design, self.h if h is None else h, a.theta0, a.xm0)
+
+    def exact_plant(self, h: float | None = None, tau: float | None = None) -> ExactPlant:
+        """A fresh exact sampled plant."""
+        return ExactPlant(self.plant, self.h if h is None else h, self.tau if tau is None else tau, self.cfg.plant.x0)
+
+
+def design_from_config(cfg: Config, gamma_scale: float = 1.0) -> STRDesign:
+    """The regulator design: reference model, Q, Gamma and sgn(b) only."""
+    a = cfg.adaptation
+    sgn_b = int(math.copysign(1.0, cfg.plant.b)) if cfg.plant.b != 0 else 0
+    return STRDesign(
+        cfg.reference_model.wn,
+        cfg.reference_model.zeta,
+        np.array(a.Q, dtype=float),
+        gamma_scale * np.array(a.Gamma, dtype=float),
+        sgn_b,
+        a.normalise,
+    )
+
+
+def build_system(cfg: Config, gamma_scale: float = 1.0) -> System:
+    """Build a :class:`System` (the config is assumed validated)."""
+    design = design_from_config(cfg, gamma_scale)
+    plant = Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b)
+    ts = theta_star(plant.a0, plant.a1, plant.b, cfg.reference_model.wn, cfg.reference_model.zeta)
+    return System(cfg, design, plant, command_from_config(cfg.command), ts, np.linalg.inv(design.Gamma))
+
+
+__all__.append("design_from_config")
