@@ -59,8 +59,14 @@ def lyapunov_value(
     return ve + absb * vt
 
 
+@njit(cache=True, nogil=True)
+def _v_series(e, theta, ts, P, Ginv, absb, out):
+    for k in range(e.shape[0]):
+        out[k] = lyapunov_value(P, Ginv, absb, ts, e[k, 0], e[k, 1], theta[k, 0], theta[k, 1], theta[k, 2])
+
+
 def lyapunov_series(e: np.ndarray, theta: np.ndarray, ts: np.ndarray, P: np.ndarray, Ginv: np.ndarray, absb: float) -> np.ndarray:
-    """V at every sample.
+    """V at every sample, with the same arithmetic as the runners' per-sample V.
 
     Parameters
     ----------
@@ -75,8 +81,10 @@ def lyapunov_series(e: np.ndarray, theta: np.ndarray, ts: np.ndarray, P: np.ndar
     absb : float
         |b|.
     """
-    d = theta - ts
-    return np.einsum("ni,ij,nj->n", e, P, e) + absb * np.einsum("ni,ij,nj->n", d, Ginv, d)
+    out = np.empty(e.shape[0])
+    _v_series(np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(theta, dtype=float),
+              np.asarray(ts, dtype=float), np.asarray(P, dtype=float), np.asarray(Ginv, dtype=float), float(absb), out)
+    return out
 
 
 # Accumulator slots, so that the numba runners and trajectory analysis share one definition.

@@ -1,0 +1,153 @@
+"""CAN FD transport through python-can (``udp_multicast`` or ``socketcan``).
+
+Each channel maps to a fixed standard id (:mod:`bus.canids`); the frame is
+the codec bytes unchanged (24, 48 or 64 B, all CAN FD lengths).
+
+udp_multicast on this host.  The stock python-can bus works with an
+interface-local group (``ff11::/16``) and ``hop_limit=0`` without changes:
+it joins the group with interface index 0, so the kernel picks the device
+of the ``ff00::/8`` multicast route (``lo`` has no multicast route, so it
+cannot be pinned there -- sends fail with ENETUNREACH).  Linux then loops
+each datagram back to local members of the group and drops the outgoing
+copy, twice over: hop limit 0, and interface-local scope is never put on a
+non-loopback wire.  No MLD report is sent for scopes below link-local.
+Verified here: 2000 frames, 2000 received, 0 packets on the NIC
+(``Ip6OutDiscards`` +2000).
+
+Quirks.  A udp_multicast bus hears its own frames, and every bus bound to
+the same UDP port hears every group joined on that port, so runs must use
+distinct ports (:func:`bus.ports.free_udp_port`) and receivers filter by
+CAN id here and by run tag in the codec.  python-can's udp_multicast needs
+``msgpack`` (the ``python-can[multicast]`` extra).  socketcan is opened
+with ``receive_own_messages=False``, so there an endpoint does not hear
+itself.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from bus.canids import ACTUATION_ID, END_ID, MEASUREMENT_ID, TELEMETRY_ID
+from bus.errors import TransportConfigError, TransportError
+from bus.settings import CanSettings
+from bus.transport import Channel, Received, Transport
+
+__all__ = ["CanTransport", "CAN_ID_BY_CHANNEL", "CHANNEL_BY_CAN_ID", "bus_kwargs"]
+
+#: Channel -> CAN id.
+CAN_ID_BY_CHANNEL: dict[Channel, int] = {
+    Channel.MEAS: MEASUREMENT_ID,
+    Channel.ACT: ACTUATION_ID,
+    Channel.TELE: TELEMETRY_ID,
+    Channel.END: END_ID,
+}
+#: CAN id -> channel.
+CHANNEL_BY_CAN_ID: dict[int, Channel] = {v: k for k, v in CAN_ID_BY_CHANNEL.items()}
+
+# Bound on one blocking send [s]; a local socket send never needs more.
+_SEND_TIMEOUT_S = 1.0
+
+
+def bus_kwargs(settings: CanSettings) -> dict:
+    """Keyword arguments for :func:`can.Bus` (after the open-time checks).
+
+    Parameters
+    ----------
+    settings : CanSettings
+        The settings.
+
+    Returns
+    -------
+    dict
+        ``interface``, ``channel`` and the interface's own options.
+
+    Raises
+    ------
+    TransportConfigError
+        If udp_multicast has no port chosen (``port == 0``).
+    """
+    if settings.interface == "udp_multicast":
+        if settings.port == 0:
+            raise TransportConfigError(
+                "port: 0 means 'not chosen'; pick one per run (bus.ports.free_udp_port)"
+            )
+        return {
+            "interface": "udp_multicast",
+            "channel": settings.channel,
+            "port": settings.port,
+            "hop_limit": settings.hop_limit,
+            "fd": True,
+            "receive_own_messages": False,
+        }
+    return {
+        "interface": "socketcan",
+        "channel": settings.channel,
+        "fd": True,
+        "receive_own_messages": False,
+    }
+
+
+class CanTransport(Transport):
+    """Endpoint on a python-can bus.
+
+    Parameters
+    ----------
+    settings : CanSettings
+        Interface settings.
+    run_id : str
+        Run identifier (not on the wire: runs are separated by port, and by
+        the run tag inside each frame).
+    subscribe : frozenset of Channel
+        Channels to receive; frames with other ids (own sends!) are dropped.
+    """
+
+    def __init__(self, settings: CanSettings, run_id: str,
+                 subscribe: frozenset[Channel]) -> None:
+        super().__init__(run_id, subscribe)
+        self.settings = settings
+        self._ids = frozenset(CAN_ID_BY_CHANNEL[c] for c in self.subscribe)
+        self._bus: can.BusABC | None = None
+
+    def _open(self) -> None:
+        kwargs = bus_kwargs(self.settings)
+        try:
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise TransportError(
+                f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}"
+            ) from exc
+
+    def _close(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()
+
+    def _send(self, channel: Channel, data) -> None:
+        msg = can.Message(
+            arbitration_id=CAN_ID_BY_CHANNEL[channel], data=bytes(data),
+            is_fd=True, bitrate_switch=True, is_extended_id=False,
+        )
+        try:
+            self._bus.send(msg, timeout=_SEND_TIMEOUT_S)
+        except can.CanError as exc:
+            raise TransportError(f"CAN send on {channel.value} failed: {exc}") from exc
+
+    def _recv(self, timeout: float) -> Received | None:
+        bus, ids = self._bus, self._ids
+        deadline = time.monotonic() + timeout
+        remaining = timeout
+        while True:
+            try:
+                msg = bus.recv(remaining)
+            except can.CanError as exc:
+                raise TransportError(f"CAN receive failed: {exc}") from exc
+            if msg is None:
+                return None
+            recv_ns = time.time_ns()
+            if msg.arbitration_id in ids and not msg.is_extended_id:
+                return Received(CHANNEL_BY_CAN_ID[msg.arbitration_id], bytes(msg.data), recv_ns)
+            # Not ours (e.g. our own frame): keep reading within the budget;
+            # at 0 s left this still drains frames already queued.
+            remaining = max(0.0, deadline - time.monotonic())

@@ -1,0 +1,250 @@
+"""Zenoh transport: one embedded session per endpoint.
+
+Keys are ``{key_prefix}/{run_id}/{channel.value}``.  The session config is
+always written out in full (:func:`zenoh_config`): scouting off unless
+asked, and ``listen/endpoints`` always set, because an unset list makes a
+peer listen on ``tcp/[::]:0`` (every interface).
+
+Topology.  With gossip scouting off a peer only exchanges data with peers
+it has a direct link to (peers do not route for each other).  So a group
+of processes that must all hear each other -- plant, controller and a
+recorder -- forms a full mesh: **every process listens on its own
+endpoint and connects to the endpoints of all the others**.  Start order
+does not matter: an unreachable ``connect`` endpoint is retried in the
+background (the session open then takes about 0.5 s longer), and a pair
+that dials each other ends up with one link.  Prefer per-run unix sockets
+(``unixsock-stream/<dir>/<name>.sock``, supported by this wheel; see
+:func:`bus.ports.unixsock_endpoint`) over ``tcp/127.0.0.1:<port>``.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import queue
+import socket
+import stat
+import time
+from typing import Any
+
+import zenoh
+
+from bus.errors import TransportConfigError, TransportError
+from bus.settings import ZenohSettings, is_loopback_endpoint
+from bus.transport import Channel, Received, Transport
+
+__all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
+
+_BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
+
+
+def key_expr(settings: ZenohSettings, run_id: str, channel: Channel) -> str:
+    """Key expression of one channel of a run.
+
+    Parameters
+    ----------
+    settings : ZenohSettings
+        Gives the key prefix.
+    run_id : str
+        Run identifier (a single key chunk).
+    channel : Channel
+        The channel.
+
+    Returns
+    -------
+    str
+        ``f"{key_prefix}/{run_id}/{channel.value}"``.
+    """
+    return f"{settings.key_prefix}/{run_id}/{channel.value}"
+
+
+def zenoh_config(settings: ZenohSettings) -> "zenoh.Config":
+    """Build the full Zenoh session config.
+
+    Parameters
+    ----------
+    settings : ZenohSettings
+        Mode, endpoints, scouting flags, extra entries.
+
+    Returns
+    -------
+    zenoh.Config
+        Config with mode, listen/connect endpoints and both scouting flags
+        set explicitly, then ``extra_json5`` applied in order.
+
+    Raises
+    ------
+    TransportConfigError
+        If Zenoh rejects an entry (the message names it).
+    """
+    cfg = zenoh.Config()
+    entries = [
+        ("mode", json.dumps(settings.mode)),
+        # Always set, even empty: unset means listen on tcp/[::]:0.
+        ("listen/endpoints", json.dumps(list(settings.listen))),
+        ("connect/endpoints", json.dumps(list(settings.connect))),
+        ("scouting/multicast/enabled", json.dumps(settings.multicast_scouting)),
+        ("scouting/gossip/enabled", json.dumps(settings.gossip_scouting)),
+    ]
+    for path, value in entries:
+        try:
+            cfg.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            raise TransportConfigError(f"{path}: rejected by zenoh: {exc}") from exc
+    for path, value in settings.extra_json5:
+        try:
+            cfg.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            raise TransportConfigError(f"extra_json5: {path!r} rejected by zenoh: {exc}") from exc
+    return cfg
+
+
+def _endpoints(cfg: "zenoh.Config", path: str, mode: str) -> list[str]:
+    value = json.loads(cfg.get_json(path))
+    if isinstance(value, dict):  # per-mode form {"peer": [...], ...}
+        value = value.get(mode, [])
+    return list(value or [])
+
+
+def effective_settings(settings: ZenohSettings) -> dict[str, Any]:
+    """Exposure-related settings as Zenoh will apply them.
+
+    Read back from the built config, so ``extra_json5`` overrides show.
+
+    Parameters
+    ----------
+    settings : ZenohSettings
+        The settings.
+
+    Returns
+    -------
+    dict
+        ``mode`` (str), ``listen`` and ``connect`` (lists of str),
+        ``multicast_scouting`` and ``gossip_scouting`` (bool), and
+        ``loopback_only`` (bool: every endpoint stays on this host).
+    """
+    cfg = zenoh_config(settings)
+    mode = json.loads(cfg.get_json("mode")) or "peer"
+    listen = _endpoints(cfg, "listen/endpoints", mode)
+    connect = _endpoints(cfg, "connect/endpoints", mode)
+    multicast = bool(json.loads(cfg.get_json("scouting/multicast/enabled")))
+    gossip = bool(json.loads(cfg.get_json("scouting/gossip/enabled")))
+    return {
+        "mode": mode,
+        "listen": listen,
+        "connect": connect,
+        "multicast_scouting": multicast,
+        "gossip_scouting": gossip,
+        "loopback_only": all(is_loopback_endpoint(e) for e in listen + connect),
+    }
+
+
+def _remove_stale_socket(endpoint: str) -> None:
+    """Unlink a unix socket file nobody listens on (left by a crash)."""
+    if not endpoint.startswith("unixsock-stream/"):
+        return
+    path = endpoint[len("unixsock-stream/"):].split("?", 1)[0].split("#", 1)[0]
+    try:
+        if not stat.S_ISSOCK(os.lstat(path).st_mode):
+            return
+    except OSError:
+        return
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(path)
+    except OSError as exc:
+        if exc.errno == errno.ECONNREFUSED:
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
+    finally:
+        probe.close()
+
+
+class ZenohTransport(Transport):
+    """Endpoint on an embedded Zenoh session.
+
+    Parameters
+    ----------
+    settings : ZenohSettings
+        Session settings.
+    run_id : str
+        Run identifier, one key chunk (no ``/ * $ ? #`` or whitespace).
+    subscribe : frozenset of Channel
+        Channels to receive.
+    """
+
+    def __init__(self, settings: ZenohSettings, run_id: str,
+                 subscribe: frozenset[Channel]) -> None:
+        super().__init__(run_id, subscribe)
+        if _BAD_CHUNK_CHARS.intersection(run_id):
+            raise TransportConfigError(
+                f"run_id: {run_id!r} must be one key chunk (no '/', '*', '$', '?', '#', blanks)"
+            )
+        self.settings = settings
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._session = None
+        self._publishers: dict[Channel, Any] = {}
+        self._subscribers: list[Any] = []
+
+    def effective_settings(self) -> dict[str, Any]:
+        """Exposure-related settings; see :func:`effective_settings`."""
+        return effective_settings(self.settings)
+
+    def key_expr(self, channel: Channel) -> str:
+        """Key expression of ``channel`` for this run."""
+        return key_expr(self.settings, self.run_id, channel)
+
+    def _open(self) -> None:
+        cfg = zenoh_config(self.settings)
+        for ep in self.settings.listen:
+            _remove_stale_socket(ep)
+        try:
+            self._session = zenoh.open(cfg)
+            put = self._queue.put
+            for ch in self.subscribe:
+                def on_sample(sample, _ch=ch, _put=put, _now=time.time_ns):
+                    _put((_ch, sample.payload.to_bytes(), _now()))
+                self._subscribers.append(
+                    self._session.declare_subscriber(self.key_expr(ch), on_sample))
+            # One publisher per channel, declared up front and reused;
+            # express skips batching (one frame per control step).
+            for ch in Channel:
+                self._publishers[ch] = self._session.declare_publisher(
+                    self.key_expr(ch), express=True)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot open zenoh session: {exc}") from exc
+
+    def _close(self) -> None:
+        for ent in [*self._publishers.values(), *self._subscribers]:
+            try:
+                ent.undeclare()
+            except Exception:  # already gone with the session; nothing to free
+                pass
+        self._publishers.clear()
+        self._subscribers.clear()
+        session, self._session = self._session, None
+        if session is not None:
+            try:
+                session.close()
+            except zenoh.ZError:
+                pass
+
+    def _send(self, channel: Channel, data) -> None:
+        try:
+            self._publishers[channel].put(data if isinstance(data, bytes) else bytes(data))
+        except zenoh.ZError as exc:
+            raise TransportError(f"zenoh put on {channel.value} failed: {exc}") from exc
+
+    def _recv(self, timeout: float) -> Received | None:
+        try:
+            if timeout <= 0.0:
+                ch, data, recv_ns = self._queue.get_nowait()
+            else:
+                ch, data, recv_ns = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        return Received(ch, data, recv_ns)

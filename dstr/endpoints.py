@@ -1,0 +1,75 @@
+"""Per-run transport plans: which endpoints each process uses.
+
+By default nothing listens beyond the host: Zenoh peers listen on per-run
+unix sockets (or free 127.0.0.1 ports) with multicast and gossip scouting
+off, keys scoped by the run id; CAN over udp_multicast uses an
+interface-local ff11:: group with hop limit 0 on a port of its own.
+
+Zenoh topology: with gossip off a peer only hears the peers it is linked to,
+so the plant listens, the controller listens and connects to the plant, and
+the recorder connects to both. A config that sets ``listen``/``connect``
+(a zenohd router, or remote hosts) is used as written for every process.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bus.ports import free_tcp_port, free_udp_port
+from bus.settings import CanSettings, InprocSettings, ZenohSettings, settings_from_dict, settings_to_dict
+from dstr.config import Config
+
+__all__ = ["ROLES", "plan_endpoints", "dump_plan", "load_plan"]
+
+ROLES = ("plant", "controller", "record")
+
+
+def plan_endpoints(cfg: Config, run_dir: Path) -> dict:
+    """Transport settings per role for one run.
+
+    Parameters
+    ----------
+    cfg : Config
+        Effective config.
+    run_dir : Path
+        A per-run directory (holds the unix sockets); keep its path short
+        (unix socket paths are limited to 107 bytes).
+    """
+    kind = cfg.transport.kind
+    if kind == "inproc":
+        s = InprocSettings(hub_name="dstr")
+        return {r: s for r in ROLES}
+    if kind == "can":
+        c = cfg.transport.can
+        port = c.port if c.port else free_udp_port()
+        s = CanSettings(interface=c.interface, channel=c.channel, port=port, hop_limit=c.hop_limit, fd=c.fd,
+                        bitrate=c.bitrate, data_bitrate=c.data_bitrate)
+        return {r: s for r in ROLES}
+    z = cfg.transport.zenoh
+    common = dict(mode=z.mode, multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
+                  key_prefix=z.key_prefix)
+    if z.listen or z.connect:
+        s = ZenohSettings(listen=tuple(z.listen), connect=tuple(z.connect), **common)
+        return {r: s for r in ROLES}
+    if z.endpoint == "unixsock":
+        ep_p = f"unixsock-stream/{run_dir / 'p.sock'}"
+        ep_c = f"unixsock-stream/{run_dir / 'c.sock'}"
+    else:
+        ep_p = f"tcp/127.0.0.1:{free_tcp_port()}"
+        ep_c = f"tcp/127.0.0.1:{free_tcp_port()}"
+    return {
+        "plant": ZenohSettings(listen=(ep_p,), **common),
+        "controller": ZenohSettings(listen=(ep_c,), connect=(ep_p,), **common),
+        "record": ZenohSettings(connect=(ep_p, ep_c), **common),
+    }
+
+
+def dump_plan(plan: dict) -> str:
+    """JSON text of a plan (for a child's ``--endpoints``)."""
+    return json.dumps({r: settings_to_dict(s) for r, s in plan.items()})
+
+
+def load_plan(text: str) -> dict:
+    """Inverse of :func:`dump_plan`."""
+    return {r: settings_from_dict(d) for r, d in json.loads(text).items()}

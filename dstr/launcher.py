@@ -1,0 +1,367 @@
+"""`dstr run`: start the plant simulator and the controller as separate processes.
+
+The launcher validates the config (exit 2 before anything starts), picks a
+fresh run id and per-run endpoints, starts `dstr record` (unless disabled),
+`dstr controller` and `dstr plant` with :mod:`subprocess` (never fork: a
+process may hold a Zenoh session), waits for them with timeouts, stops the
+survivor when one side fails, reports each exit status and prints the run's
+summary. ``transport = "inproc"`` runs both services as threads of this
+process instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dstr.analysis import Metrics, lyapunov_series, metrics_from_trajectory
+from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
+from dstr.config import Config, config_to_dict, load_config, with_overrides
+from dstr.endpoints import dump_plan, plan_endpoints
+from dstr.processes import exit_code_for, load_result
+from dstr.system import build_system
+
+__all__ = ["RunOutcome", "new_run_id", "run", "cmd_run", "summarise"]
+
+
+def new_run_id() -> str:
+    """A fresh run id: UTC time plus 32 random bits (unique across concurrent runs)."""
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(4)
+
+
+@dataclass
+class RunOutcome:
+    """Everything a run produced.
+
+    Attributes
+    ----------
+    status : str
+        ``complete``, ``diverged``, ``peer_lost``, ``failed`` or ``interrupted``.
+    exits : dict
+        Exit status per process role (``None`` for in-process threads).
+    x, u, xm, theta, r : ndarray
+        Per-sample trajectories (plant state, applied actuation, model state,
+        gains before the update, command), length N + 1.
+    """
+
+    run_id: str
+    transport: str
+    status: str
+    exits: dict
+    messages: dict
+    metrics: Metrics | None
+    steps: int
+    steps_per_s: float
+    wall_s: float
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    xm: np.ndarray | None = None
+    theta: np.ndarray | None = None
+    r: np.ndarray | None = None
+    counters: dict = field(default_factory=dict)
+    log: str | None = None
+    plant: dict | None = None
+    controller: dict | None = None
+    recorder: dict | None = None
+
+
+def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | None, dict]:
+    """Metrics of a bus run from the two sides' per-sample records (the one metrics module)."""
+    if plant is None or ctrl is None:
+        return None, {}
+    n = int(min(plant["steps"], ctrl["steps"]))
+    if n == 0:
+        return None, {}
+    x = plant["x"][:n]
+    xm = ctrl["xm"][:n]
+    th = ctrl["theta"][:n]
+    e = x - xm
+    V = lyapunov_series(e, th, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb)
+    lim = sys_.cfg.limits
+    m = metrics_from_trajectory(e, V, th, x=x, x_bound=lim.x_bound, theta_bound=lim.theta_bound)
+    return m, {"x": x, "u": plant["u"][:n], "xm": xm, "theta": th, "r": ctrl["r"][:n]}
+
+
+def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path, log: str | None) -> list[str]:
+    cmd = [sys.executable, "-m", "dstr", role, "--config", str(cfg_path), "--run-id", run_id,
+           "--endpoints", plan_json, "--out", str(out)]
+    if log is not None:
+        cmd += ["--log", log]
+    return cmd
+
+
+def _wait_file(path: Path, proc: subprocess.Popen, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if path.exists():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.01)
+    return False
+
+
+def _stop(proc: subprocess.Popen, grace: float) -> int:
+    """SIGTERM, then SIGKILL after ``grace`` seconds; returns the exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    return proc.returncode
+
+
+def _tail(path: Path, n: int = 20) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join(lines[-n:])
+
+
+def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
+    from bus.settings import InprocSettings
+    from bus.transport import open_transport
+    from dstr.processes import SUBSCRIPTIONS, make_controller_service, make_plant_service
+
+    s = InprocSettings(hub_name="dstr-inproc")
+    results: dict = {}
+    with open_transport(s, run_id, SUBSCRIPTIONS["controller"]) as tc, \
+            open_transport(s, run_id, SUBSCRIPTIONS["plant"]) as tp:
+        ctrl = make_controller_service(cfg, tc, run_id)
+        plant = make_plant_service(cfg, tp, run_id)
+        th = threading.Thread(target=lambda: results.__setitem__("controller", ctrl.run()), daemon=True)
+        th.start()
+        try:
+            results["plant"] = plant.run()
+        except KeyboardInterrupt:
+            plant.request_stop()
+            ctrl.request_stop()
+            raise
+        finally:
+            th.join(timeout=cfg.run.peer_timeout_s + 5.0)
+    import dataclasses
+
+    conv = lambda r: {f.name: getattr(r, f.name) for f in dataclasses.fields(r)}
+    return conv(results["plant"]), conv(results["controller"]), {}
+
+
+def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool = True,
+        keep_dir: bool = False) -> RunOutcome:
+    """Run one lockstep experiment over the configured transport.
+
+    Parameters
+    ----------
+    cfg : Config
+        Validated effective config.
+    log : str, optional
+        MCAP path; default ``<run.log_dir>/<run_id>.mcap`` when recording.
+    record : bool
+        Start the MCAP recorder process.
+    """
+    sys_ = build_system(cfg)
+    run_id = new_run_id()
+    kind = cfg.transport.kind
+    t0 = time.perf_counter()
+    if kind == "inproc":
+        plant, ctrl, _ = _run_inproc(cfg, run_id)
+        exits = {"plant": None, "controller": None}
+        msgs = {k: v["message"] for k, v in (("plant", plant), ("controller", ctrl)) if v.get("message")}
+        return _outcome(sys_, run_id, kind, plant, ctrl, None, exits, msgs, None, time.perf_counter() - t0)
+    run_dir = Path(tempfile.mkdtemp(prefix="dstr-", dir="/tmp"))
+    procs: dict[str, subprocess.Popen] = {}
+    files = {}
+    try:
+        cfg_path = run_dir / "config.json"
+        cfg_path.write_text(json.dumps(config_to_dict(cfg)))
+        plan_json = dump_plan(plan_endpoints(cfg, run_dir))
+        log_path = None
+        if record:
+            Path(cfg.run.log_dir).mkdir(parents=True, exist_ok=True)
+            log_path = log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap")
+        order = (["record"] if record else []) + ["controller", "plant"]
+        for role in order:
+            out = run_dir / f"{role}.npz"
+            err = open(run_dir / f"{role}.err", "w")
+            files[role] = err
+            procs[role] = subprocess.Popen(
+                _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
+                stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
+            )
+            if role == "record" and not _wait_file(Path(str(out) + ".ready"), procs[role], cfg.run.startup_timeout_s):
+                raise RuntimeError("the MCAP recorder did not start:\n" + _tail(run_dir / "record.err"))
+        exits = _supervise(procs, cfg)
+        wall = time.perf_counter() - t0
+        res = {}
+        for role in ("plant", "controller", "record"):
+            p = run_dir / f"{role}.npz"
+            res[role] = load_result(p) if p.exists() else None
+        msgs = {}
+        for role in procs:
+            files[role].close()
+            text = _tail(run_dir / f"{role}.err")
+            if exits.get(role) not in (0, None) or (res.get(role) or {}).get("message"):
+                msgs[role] = text or (res.get(role) or {}).get("message", "")
+        return _outcome(sys_, run_id, kind, res["plant"], res["controller"], res["record"], exits, msgs, log_path, wall)
+    except KeyboardInterrupt:
+        for p in procs.values():
+            _stop(p, cfg.run.peer_timeout_s + 5.0)
+        raise
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+        for f in files.values():
+            f.close()
+        if not keep_dir:
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _supervise(procs: dict, cfg: Config) -> dict:
+    """Wait for plant and controller; stop the survivor if one fails; then stop the recorder."""
+    loop_roles = [r for r in ("plant", "controller") if r in procs]
+    grace = cfg.run.peer_timeout_s + 5.0
+    failed_at = None
+    while True:
+        codes = {r: procs[r].poll() for r in loop_roles}
+        if all(c is not None for c in codes.values()):
+            break
+        if failed_at is None and any(c not in (None, 0) for c in codes.values()):
+            failed_at = time.monotonic()
+        if failed_at is not None and time.monotonic() - failed_at > grace:
+            for r in loop_roles:
+                _stop(procs[r], 2.0)
+            break
+        if "record" in procs and procs["record"].poll() not in (None, 0) and failed_at is None:
+            failed_at = time.monotonic()  # the recorder died: let the loop finish, report it
+        time.sleep(0.02)
+    exits = {r: procs[r].returncode for r in loop_roles}
+    if "record" in procs:
+        rec = procs["record"]
+        if rec.poll() is None:
+            rec.send_signal(signal.SIGINT)  # finalise the MCAP file
+            try:
+                rec.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                rec.kill()
+                rec.wait(timeout=10)
+        exits["record"] = rec.returncode
+    return exits
+
+
+def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) -> RunOutcome:
+    metrics, arrays = summarise(sys_, plant, ctrl)
+    statuses = [d.get("status") for d in (plant, ctrl) if d]
+    loop_exits = [exits.get(r) for r in ("plant", "controller")]
+    if plant is None or ctrl is None:
+        status = "failed"
+    elif "interrupted" in statuses:
+        status = "interrupted"
+    elif any(s != "complete" for s in statuses) or any(c not in (0, None) for c in loop_exits):
+        status = "peer_lost" if "peer_lost" in statuses else "failed"
+    elif metrics is not None and metrics.diverged:
+        status = "diverged"
+    else:
+        status = "complete"
+    if "record" in exits and exits["record"] not in (0, None) and status == "complete":
+        status = "failed"
+        msgs.setdefault("record", f"recorder exited with {exits['record']}")
+    steps = int(plant["steps"]) if plant else 0
+    pw = float(plant["wall_s"]) if plant else 0.0
+    counters = {}
+    for name, d in (("plant", plant), ("controller", ctrl)):
+        if d and d.get("counters"):
+            counters[name] = d["counters"]
+    return RunOutcome(run_id, kind, status, exits, msgs, metrics, steps, steps / pw if pw > 0 else 0.0, wall,
+                      counters=counters, log=log_path, plant=plant, controller=ctrl, recorder=rec, **arrays)
+
+
+def outcome_json(o: RunOutcome, sys_) -> dict:
+    """The DESIGN's summary fields for `dstr run --json`."""
+    m = o.metrics
+    return {
+        "run_id": o.run_id,
+        "transport": o.transport,
+        "status": o.status,
+        "theta_star": [float(v) for v in sys_.theta_star],
+        "theta_final": m.theta_final if m else None,
+        "tail_rms_e1": m.tail_rms_e1 if m else None,
+        "max_dV": m.max_dV if m else None,
+        "sum_pos_dV": m.sum_pos_dV if m else None,
+        "diverged": bool(m.diverged) if m else False,
+        "steps": o.steps,
+        "steps_per_s": round(o.steps_per_s, 1),
+        "wall_s": round(o.wall_s, 3),
+        "exits": o.exits,
+        "messages": o.messages,
+        "counters": o.counters,
+        "log": o.log,
+        "h": sys_.cfg.simulation.h,
+        "tau": sys_.cfg.simulation.tau,
+        "duration": sys_.cfg.simulation.duration,
+    }
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = with_overrides(load_config(args.config), h=args.h, tau=args.tau, duration=args.duration,
+                         transport=args.transport, mode=args.mode)
+    if cfg.run.mode == "realtime":
+        from dstr.realtime import cmd_run_realtime
+
+        return cmd_run_realtime(cfg, args)
+    sys_ = build_system(cfg)
+    record = cfg.run.record and not args.no_log and cfg.transport.kind != "inproc"
+    if not args.json:
+        print(f"dstr run: lockstep over {cfg.transport.kind}, h={cfg.simulation.h:g} s, tau={cfg.simulation.tau:g} s, "
+              f"T={cfg.simulation.duration:g} s ...", file=sys.stderr)
+    try:
+        o = run(cfg, log=args.log, record=record)
+    except KeyboardInterrupt:
+        print("dstr run: interrupted; children stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    out = outcome_json(o, sys_)
+
+    def human() -> str:
+        m = o.metrics
+        lines = [f"run {o.run_id} over {o.transport}: {o.status}"]
+        for role, code in o.exits.items():
+            lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
+        for role, msg in o.messages.items():
+            for ln in msg.splitlines()[-3:]:
+                lines.append(f"  {role}: {ln}")
+        if m:
+            lines += [
+                "Ideal gains (validation only): " + ", ".join(f"{v:.8f}" for v in sys_.theta_star),
+                "Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in m.theta_final),
+                "Tail RMS of e1 (final quarter): " + ("n/a" if m.tail_rms_e1 is None else f"{m.tail_rms_e1:.9f}"),
+                "Max sampled increase of V: " + ("n/a" if m.max_dV is None else f"{m.max_dV:.6e}"),
+            ]
+        lines.append(f"Steps: {o.steps} in {o.wall_s:.2f} s wall ({o.steps_per_s:,.0f} lockstep steps/s)")
+        if o.counters:
+            lines.append(f"Frames rejected/ignored: {o.counters}")
+        if o.log:
+            lines.append(f"Log: {o.log}")
+        return "\n".join(lines)
+
+    emit(out, args.json, human)
+    if o.status == "complete":
+        return EXIT_OK
+    if o.status == "interrupted":
+        return EXIT_INTERRUPTED
+    return EXIT_FAIL
