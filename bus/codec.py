@@ -490,9 +490,9 @@ def run_tag_for(run_id: str) -> int:
     Returns
     -------
     int
-        CRC-32 of the UTF-8 run id folded to 16 bits, in 1..65535 (never 0,
-        so 0 can never match a real run).
+        Low 16 bits of the CRC-32 of the UTF-8 run id, in 1..65535 (0 maps
+        to 0xFFFF, so 0 never matches a real run).  Numbered ids such as
+        ``sweep-0000`` .. ``sweep-4999`` all get distinct tags (checked in
+        the tests); unrelated ids collide with the usual 1/65536 chance.
     """
-    crc = zlib.crc32(run_id.encode("utf-8"))
-    tag = (crc >> 16) ^ (crc & 0xFFFF)
-    return tag or 0xFFFF
+    return (zlib.crc32(run_id.encode("utf-8")) & 0xFFFF) or 0xFFFF

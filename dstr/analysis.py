@@ -26,6 +26,7 @@ __all__ = [
     "acc_sample",
     "acc_finish",
     "metrics_from_trajectory",
+    "closed_loop_metrics",
 ]
 
 
@@ -225,3 +226,23 @@ def metrics_from_trajectory(e: np.ndarray, V: np.ndarray, theta: np.ndarray, *, 
     _fold(acc, np.ascontiguousarray(e[:steps]), np.ascontiguousarray(V[:steps]), tail_start(n))
     last = theta[steps - 1] if steps > 0 else theta[0]
     return acc_finish(acc, last, diverged, steps)
+
+
+def closed_loop_metrics(x: np.ndarray, xm: np.ndarray, theta: np.ndarray, ts: np.ndarray, P: np.ndarray,
+                        Ginv: np.ndarray, absb: float, x_bound: float, theta_bound: float) -> tuple[Metrics, np.ndarray]:
+    """Metrics and V of a recorded closed loop (bus runs, logs): the one path for both.
+
+    Parameters
+    ----------
+    x, xm : (n, 2) ndarray
+        Plant and reference model state at the samples.
+    theta : (n, 3) ndarray
+        Gains at the samples (before each update).
+    ts, P, Ginv, absb
+        theta*, the Lyapunov matrix, Gamma^-1 and |b|.
+    x_bound, theta_bound : float
+        Divergence bounds.
+    """
+    e = x - xm
+    V = lyapunov_series(e, theta, ts, P, Ginv, absb)
+    return metrics_from_trajectory(e, V, theta, x=x, x_bound=x_bound, theta_bound=theta_bound), V

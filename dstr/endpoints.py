@@ -6,8 +6,8 @@ off, keys scoped by the run id; CAN over udp_multicast uses an
 interface-local ff11:: group with hop limit 0 on a port of its own.
 
 Zenoh topology: with gossip off a peer only hears the peers it is linked to,
-so the plant listens, the controller listens and connects to the plant, and
-the recorder connects to both. A config that sets ``listen``/``connect``
+so the recorder (started first) listens, the plant listens and connects to
+the recorder, and the controller listens and connects to both. A config that sets ``listen``/``connect``
 (a zenohd router, or remote hosts) is used as written for every process.
 """
 
@@ -25,7 +25,7 @@ __all__ = ["ROLES", "plan_endpoints", "dump_plan", "load_plan"]
 ROLES = ("plant", "controller", "record")
 
 
-def plan_endpoints(cfg: Config, run_dir: Path) -> dict:
+def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
     """Transport settings per role for one run.
 
     Parameters
@@ -53,15 +53,16 @@ def plan_endpoints(cfg: Config, run_dir: Path) -> dict:
         s = ZenohSettings(listen=tuple(z.listen), connect=tuple(z.connect), **common)
         return {r: s for r in ROLES}
     if z.endpoint == "unixsock":
-        ep_p = f"unixsock-stream/{run_dir / 'p.sock'}"
-        ep_c = f"unixsock-stream/{run_dir / 'c.sock'}"
+        ep_p, ep_c, ep_r = (f"unixsock-stream/{run_dir / n}" for n in ("p.sock", "c.sock", "r.sock"))
     else:
-        ep_p = f"tcp/127.0.0.1:{free_tcp_port()}"
-        ep_c = f"tcp/127.0.0.1:{free_tcp_port()}"
+        ep_p, ep_c, ep_r = (f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(3))
+    # The recorder starts first and listens; the others link to it when they open,
+    # so it hears every frame from the first measurement on.
+    rec = (ep_r,) if record else ()
     return {
-        "plant": ZenohSettings(listen=(ep_p,), **common),
-        "controller": ZenohSettings(listen=(ep_c,), connect=(ep_p,), **common),
-        "record": ZenohSettings(connect=(ep_p, ep_c), **common),
+        "record": ZenohSettings(listen=(ep_r,), **common),
+        "plant": ZenohSettings(listen=(ep_p,), connect=rec, **common),
+        "controller": ZenohSettings(listen=(ep_c,), connect=(ep_p,) + rec, **common),
     }
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dstr.analysis import Metrics, lyapunov_series, metrics_from_trajectory
+from dstr.analysis import Metrics, closed_loop_metrics
 from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
 from dstr.config import Config, config_to_dict, load_config, with_overrides
 from dstr.endpoints import dump_plan, plan_endpoints
@@ -88,10 +88,9 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
     x = plant["x"][:n]
     xm = ctrl["xm"][:n]
     th = ctrl["theta"][:n]
-    e = x - xm
-    V = lyapunov_series(e, th, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb)
     lim = sys_.cfg.limits
-    m = metrics_from_trajectory(e, V, th, x=x, x_bound=lim.x_bound, theta_bound=lim.theta_bound)
+    m, _ = closed_loop_metrics(x, xm, th, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
+                               lim.x_bound, lim.theta_bound)
     return m, {"x": x, "u": plant["u"][:n], "xm": xm, "theta": th, "r": ctrl["r"][:n]}
 
 
@@ -189,7 +188,7 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
     try:
         cfg_path = run_dir / "config.json"
         cfg_path.write_text(json.dumps(config_to_dict(cfg)))
-        plan_json = dump_plan(plan_endpoints(cfg, run_dir))
+        plan_json = dump_plan(plan_endpoints(cfg, run_dir, record))
         log_path = None
         if record:
             Path(cfg.run.log_dir).mkdir(parents=True, exist_ok=True)

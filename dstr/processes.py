@@ -23,7 +23,7 @@ from dstr.config import load_config
 from dstr.endpoints import load_plan
 from dstr.system import build_system, design_from_config
 
-__all__ = ["cmd_process", "save_result", "load_result", "exit_code_for"]
+__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for"]
 
 
 def exit_code_for(status: str) -> int:
@@ -47,6 +47,13 @@ def save_result(path: str | Path, result) -> None:
     tmp = Path(str(path) + ".tmp.npz")
     np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
     tmp.replace(path)  # atomic: a reader never sees half a result
+
+
+def save_result_dict(path: str | Path, meta: dict) -> None:
+    """Write a plain dict result (no arrays) in the same format."""
+    tmp = Path(str(path) + ".tmp.npz")
+    np.savez(tmp, meta=np.array(json.dumps(meta)))
+    tmp.replace(path)
 
 
 def load_result(path: str | Path) -> dict:

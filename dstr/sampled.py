@@ -4,6 +4,13 @@ One numba lane function (:func:`_run_lane`) runs one config through samples
 k = 0..N following the DESIGN's convention; :func:`run_single` records the
 whole trajectory, :func:`run_batch` runs many lanes in parallel (one array
 row per config) with the *same* lane function, so both agree bit for bit.
+
+The per-sample arithmetic is exactly that of the bus processes: r_k =
+``command_value(kind, params, k * h)``, then :func:`controller.kernel.kernel_step`
+and :func:`plant_sim.exact.plant_step`. The batch runner only changes *where*
+r_k comes from: it evaluates ``command_value`` once per distinct h into a
+table (same call, same argument ``k * h``, hence the same double), because
+the three sines per sample were most of a lane's cost.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -20,22 +28,41 @@ from dstr.analysis import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, l
 from dstr.system import System, build_system, design_from_config, n_samples
 from plant_sim.exact import NPCOEF, build_plant_coefficients, plant_step
 
-__all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS"]
+__all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES"]
 
 #: Columns of a recorded trajectory.
 REC_COLUMNS = ("t", "r", "x1", "x2", "xm1", "xm2", "th1", "th2", "thr", "u", "V")
 _NREC = len(REC_COLUMNS)
 
+#: Memory budget (bytes) of the batch runner's r_k tables; h values beyond it
+#: evaluate the command in the lane instead (same numbers, slower).
+RTAB_MAX_BYTES = 256 * 2**20
+
 
 @njit(cache=True, nogil=True)
-def _run_lane(c, st, pc, x, line, m, ck, cp, N, h, P, Ginv, absb, ts, xb, thb,
+def _command_table(ck, cp, h, N, out):
+    """out[k] = r(k h) for k = 0..N, by the very call the lane makes."""
+    for k in range(N + 1):
+        t = k * h
+        out[k] = command_value(ck, cp, t)
+
+
+@njit(cache=True, nogil=True)
+def _run_lane(c, st, pc, x, line, m, ck, cp, rtab, use_tab, N, h, P, Ginv, absb, ts, xb, thb,
               eref, use_ref, acc, fin, rec, rec_on):
-    """Run one lane; returns samples processed (N + 1 unless diverged) and a diverged flag."""
+    """Run one lane; returns samples processed (N + 1 unless diverged) and a diverged flag.
+
+    ``use_tab`` takes r_k from ``rtab[k]`` (built by :func:`_command_table`)
+    instead of calling ``command_value``; the value is the same double.
+    """
     k_tail = int(0.75 * (N + 1))
     acc_init(acc)
     for k in range(N + 1):
         t = k * h
-        r = command_value(ck, cp, t)
+        if use_tab:
+            r = rtab[k]
+        else:
+            r = command_value(ck, cp, t)
         x1 = x[0]
         x2 = x[1]
         fin[0] = x1
@@ -75,15 +102,18 @@ def _run_lane(c, st, pc, x, line, m, ck, cp, N, h, P, Ginv, absb, ts, xb, thb,
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _run_lanes(C, ST, PC, X, LINE, M, ck, cp, NN, H, P, GINV, ABSB, TS, xb, thb,
+def _run_lanes(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
                EREF, REFIDX, ACC, FIN, STEPS, DIV):
     dummy = np.zeros((1, _NREC))
     for i in prange(C.shape[0]):
         j = REFIDX[i]
         use = j >= 0
         jj = j if use else 0
-        s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, NN[i], H[i], P, GINV[i],
-                         ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
+        q = RIDX[i]
+        tab = q >= 0
+        qq = q if tab else 0
+        s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
+                         GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
         STEPS[i] = s
         DIV[i] = d
 
@@ -144,20 +174,61 @@ class BatchResult:
     steps: np.ndarray
 
 
-def _lane_arrays(sys: System, lane: Lane, duration: float):
-    cfg = sys.cfg
-    design = sys.design if lane.gamma_scale == 1.0 else design_from_config(cfg, lane.gamma_scale)
-    c = build_coefficients(design, lane.h)
-    pc, m = build_plant_coefficients(sys.plant, lane.h, lane.tau)
-    st = np.zeros(NSTATE)
-    st[0:2] = cfg.adaptation.xm0
-    st[2:5] = cfg.adaptation.theta0
-    return c, pc, m, st, np.linalg.inv(design.Gamma), n_samples(duration, lane.h)
+class _LaneBuilder:
+    """Lane coefficient arrays, each matrix exponential computed once per distinct key.
+
+    ``build_coefficients`` depends on (h, Gamma scale) only, the plant's on
+    (h, tau) only, so a (h, tau, Gamma-scale) grid costs |h| x |scale| + |h| x |tau|
+    discretisations instead of one per lane. Same calls, same numbers.
+    """
+
+    def __init__(self, sys: System, duration: float) -> None:
+        self.sys = sys
+        self.duration = duration
+        self._design: dict = {1.0: (sys.design, sys.Ginv)}
+        self._c: dict = {}
+        self._pc: dict = {}
+        st = np.zeros(NSTATE)
+        st[0:2] = sys.cfg.adaptation.xm0
+        st[2:5] = sys.cfg.adaptation.theta0
+        self.st0 = st
+
+    def design(self, scale: float):
+        if scale not in self._design:
+            d = design_from_config(self.sys.cfg, scale)
+            self._design[scale] = (d, np.linalg.inv(d.Gamma))
+        return self._design[scale]
+
+    def coefficients(self, lane: Lane):
+        kc = (lane.h, lane.gamma_scale)
+        if kc not in self._c:
+            self._c[kc] = build_coefficients(self.design(lane.gamma_scale)[0], lane.h)
+        kp = (lane.h, lane.tau)
+        if kp not in self._pc:
+            self._pc[kp] = build_plant_coefficients(self.sys.plant, lane.h, lane.tau)
+        pc, m = self._pc[kp]
+        return self._c[kc], pc, m, self.design(lane.gamma_scale)[1], n_samples(self.duration, lane.h)
+
+
+def _check_lane(lane: Lane) -> None:
+    for name in ("h", "tau", "gamma_scale"):
+        v = getattr(lane, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            raise ValueError(f"lane {name} must be a finite number, got {v!r}")
+    if not lane.h > 0.0:
+        raise ValueError(f"lane sample period h must be > 0, got {lane.h!r}")
+    if lane.tau < 0.0:
+        raise ValueError(f"lane latency tau must be >= 0, got {lane.tau!r}")
+    if not lane.gamma_scale > 0.0:
+        raise ValueError(f"lane gamma_scale must be > 0 (Gamma must stay positive definite), got {lane.gamma_scale!r}")
 
 
 def run_single(sys: System, h: float | None = None, tau: float | None = None, duration: float | None = None,
                gamma_scale: float = 1.0, eref: np.ndarray | None = None) -> SampledRun:
     """Run one config in process and record every sample.
+
+    r_k is evaluated in the loop with ``command_value(kind, params, k * h)``,
+    exactly as the controller process does.
 
     Parameters
     ----------
@@ -166,16 +237,20 @@ def run_single(sys: System, h: float | None = None, tau: float | None = None, du
     h, tau, duration : float, optional
         Sample period, latency, horizon (s); default from the config.
     gamma_scale : float
-        Multiplies Gamma.
+        Multiplies Gamma (-).
     eref : (N+1, 2) ndarray, optional
-        Reference tracking error at the samples (for the departure metric).
+        Reference tracking error at the samples t_k = k h (for the departure
+        metric ``sup_dep_e``).
     """
     cfg = sys.cfg
     h = cfg.simulation.h if h is None else h
     tau = cfg.simulation.tau if tau is None else tau
     T = cfg.simulation.duration if duration is None else duration
     lane = Lane(h, tau, gamma_scale)
-    c, pc, m, st, Ginv, N = _lane_arrays(sys, lane, T)
+    _check_lane(lane)
+    builder = _LaneBuilder(sys, T)
+    c, pc, m, Ginv, N = builder.coefficients(lane)
+    st = builder.st0.copy()
     x = np.array(cfg.plant.x0, dtype=float)
     line = np.zeros(m + 2)
     rec = np.full((N + 1, _NREC), np.nan)
@@ -183,16 +258,42 @@ def run_single(sys: System, h: float | None = None, tau: float | None = None, du
     fin = np.zeros(7)
     ck, cp = sys.command.compile()
     use = eref is not None
-    er = np.ascontiguousarray(eref) if use else np.zeros((1, 2))
-    steps, div = _run_lane(c, st, pc, x, line, m, ck, cp, N, h, sys.design.P, Ginv, sys.absb, sys.theta_star,
-                           cfg.limits.x_bound, cfg.limits.theta_bound, er, use, acc, fin, rec, True)
+    if use and eref.shape[0] < N + 1:
+        raise ValueError(f"eref must have N + 1 = {N + 1} rows, got {eref.shape[0]}")
+    er = np.ascontiguousarray(eref, dtype=np.float64) if use else np.zeros((1, 2))
+    steps, div = _run_lane(c, st, pc, x, line, m, ck, cp, np.zeros(1), False, N, h, sys.design.P, Ginv,
+                           sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, er, use,
+                           acc, fin, rec, True)
     metrics = acc_finish(acc, fin[4:7], bool(div), int(steps), use)
     return SampledRun(rec, metrics, h, tau)
+
+
+def _balanced_order(cost: np.ndarray, n_threads: int) -> np.ndarray:
+    """A lane order under which numba's static split of ``prange`` balances the work.
+
+    prange hands each thread one contiguous block of (about) L / n_threads
+    iterations. Dealing the lanes, most expensive first, in a snake over
+    n_threads groups and concatenating the groups gives every block about
+    the same total cost. The order does not change any lane's numbers.
+    """
+    L = cost.shape[0]
+    if n_threads <= 1 or L <= n_threads:
+        return np.arange(L)
+    by_cost = np.argsort(-cost, kind="stable")
+    groups: list[list[int]] = [[] for _ in range(n_threads)]
+    for pos, i in enumerate(by_cost):
+        rnd, j = divmod(pos, n_threads)
+        groups[j if rnd % 2 == 0 else n_threads - 1 - j].append(int(i))
+    return np.array([i for g in groups for i in g], dtype=np.int64)
 
 
 def run_batch(sys: System, lanes, duration: float | None = None,
               erefs: list[np.ndarray] | None = None, ref_index=None) -> BatchResult:
     """Run many configs at once (numba, parallel over lanes).
+
+    Every lane gives the same numbers as :func:`run_single` with the same
+    (h, tau, gamma_scale) and reference: the lane function is shared, and the
+    r_k table holds the very doubles the in-loop command evaluation gives.
 
     Parameters
     ----------
@@ -201,47 +302,81 @@ def run_batch(sys: System, lanes, duration: float | None = None,
     lanes : sequence of Lane
         One per configuration.
     duration : float, optional
-        Horizon (s).
+        Horizon (s); default from the config.
     erefs : list of (n_j, 2) ndarrays, optional
         Reference error trajectories; lane i uses ``erefs[ref_index[i]]``
-        sampled on its own grid (``ref_index[i] = -1``: none).
+        sampled on its own grid t_k = k h (``ref_index[i] = -1``: none).
+    ref_index : sequence of int, optional
+        Required with ``erefs``: one entry per lane.
+
+    Returns
+    -------
+    BatchResult
+        In the order of ``lanes``.
     """
     cfg = sys.cfg
     lanes = tuple(lanes)
+    for ln in lanes:
+        _check_lane(ln)
     T = cfg.simulation.duration if duration is None else duration
     L = len(lanes)
+    if L == 0:
+        return BatchResult((), (), np.zeros((0, 7)), np.zeros(0, dtype=np.int64))
+    builder = _LaneBuilder(sys, T)
     C = np.zeros((L, NCOEF))
     PC = np.zeros((L, NPCOEF))
-    ST = np.zeros((L, NSTATE))
+    ST = np.tile(builder.st0, (L, 1))
     GINV = np.zeros((L, 3, 3))
     M = np.zeros(L, dtype=np.int64)
     NN = np.zeros(L, dtype=np.int64)
     H = np.zeros(L)
-    cache: dict = {}
     for i, ln in enumerate(lanes):
-        key = (ln.h, ln.tau, ln.gamma_scale)
-        if key not in cache:
-            cache[key] = _lane_arrays(sys, ln, T)
-        c, pc, m, st, Ginv, N = cache[key]
-        C[i], PC[i], ST[i], GINV[i], M[i], NN[i], H[i] = c, pc, st, Ginv, m, N, ln.h
+        c, pc, m, Ginv, N = builder.coefficients(ln)
+        C[i], PC[i], GINV[i], M[i], NN[i], H[i] = c, pc, Ginv, m, N, ln.h
+    # r_k tables, one row per distinct h (most-used h first, within the memory budget).
+    ck, cp = sys.command.compile()
+    hs, inv, counts = np.unique(H, return_inverse=True, return_counts=True)
+    n_of_h = np.array([n_samples(T, float(v)) for v in hs], dtype=np.int64)
+    rows: dict[int, int] = {}
+    budget = RTAB_MAX_BYTES
+    for u in np.argsort(-counts, kind="stable"):
+        need = 8 * (int(n_of_h[u]) + 1)
+        if need <= budget:
+            rows[int(u)] = len(rows)
+            budget -= need
+    RTAB = np.zeros((max(1, len(rows)), (int(n_of_h.max()) + 1) if rows else 1))
+    for u, q in rows.items():
+        _command_table(ck, cp, float(hs[u]), int(n_of_h[u]), RTAB[q])
+    RIDX = np.array([rows.get(int(u), -1) for u in inv], dtype=np.int64)
     LINE = np.zeros((L, int(M.max()) + 2))
     X = np.tile(np.array(cfg.plant.x0, dtype=float), (L, 1))
     if erefs:
+        if ref_index is None or len(ref_index) != L:
+            raise ValueError("ref_index must give one entry per lane when erefs are given")
         nmax = max(e.shape[0] for e in erefs)
         EREF = np.zeros((len(erefs), nmax, 2))
         for j, e in enumerate(erefs):
             EREF[j, : e.shape[0]] = e
         REFIDX = np.asarray(ref_index, dtype=np.int64)
+        for i in range(L):
+            j = REFIDX[i]
+            if j >= 0 and erefs[j].shape[0] < NN[i] + 1:
+                raise ValueError(f"erefs[{j}] has {erefs[j].shape[0]} rows, lane {i} needs N + 1 = {NN[i] + 1}")
     else:
         EREF = np.zeros((1, 1, 2))
         REFIDX = np.full(L, -1, dtype=np.int64)
+    # Balance the two (or n) threads' blocks, then undo the permutation.
+    order = _balanced_order(NN.astype(float), numba.get_num_threads())
     ACC = np.zeros((L, ACC_SIZE))
     FIN = np.zeros((L, 7))
     STEPS = np.zeros(L, dtype=np.int64)
     DIV = np.zeros(L, dtype=np.bool_)
-    ck, cp = sys.command.compile()
-    _run_lanes(C, ST, PC, X, LINE, M, ck, cp, NN, H, sys.design.P, GINV, sys.absb, sys.theta_star,
-               cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX, ACC, FIN, STEPS, DIV)
+    o = order
+    acc_o, fin_o, steps_o, div_o = ACC[o], FIN[o], STEPS[o], DIV[o]
+    _run_lanes(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
+               GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o],
+               acc_o, fin_o, steps_o, div_o)
+    ACC[o], FIN[o], STEPS[o], DIV[o] = acc_o, fin_o, steps_o, div_o
     metrics = tuple(
         acc_finish(ACC[i], FIN[i, 4:7], bool(DIV[i]), int(STEPS[i]), REFIDX[i] >= 0) for i in range(L)
     )

@@ -1,0 +1,279 @@
+"""The MCAP log: channels, schemas, the writer, and a reader that recovers truncated files.
+
+Channels (``json`` messages with ``jsonschema`` schemas, so Foxglove plots
+them without conversion): ``/dstr/measurement``, ``/dstr/actuation``,
+``/dstr/telemetry``, ``/dstr/end`` and ``/dstr/rejected`` (frames that
+failed decoding, with the reason). Every message carries its sequence
+number ``seq`` and sample time ``t``.
+
+Clock: every timestamp is ``time.time_ns()`` (CLOCK_REALTIME, ns since the
+Unix epoch) of the process that took it, so times from the plant, the
+controller and the recorder on one host are comparable:
+
+* ``log_time`` - when the recorder received the frame;
+* ``publish_time`` - when the sender sent it (``send_ns`` on the wire);
+* in the body: ``send_ns``, and for actuations ``meas_recv_ns`` (controller
+  received the measurement) and ``step_ns`` (kernel compute time).
+
+Metadata records: ``dstr.config`` (the effective config as JSON),
+``dstr.run`` (run id, transport, clock) and ``dstr.versions``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions"]
+
+TOPICS = {
+    "meas": "/dstr/measurement",
+    "act": "/dstr/actuation",
+    "tele": "/dstr/telemetry",
+    "end": "/dstr/end",
+    "rejected": "/dstr/rejected",
+}
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+
+
+def _schema(title: str, props: dict, desc: str) -> dict:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": desc,
+            "type": "object", "properties": props, "required": sorted(props)}
+
+
+SCHEMAS = {
+    "meas": _schema("dstr.Measurement", {"seq": _INT, "t": _NUM, "x1": _NUM, "x2": _NUM, "u_applied": _NUM,
+                                          "send_ns": _INT},
+                    "Plant state sample k (plant -> controller); t in s, send_ns ns since the epoch."),
+    "act": _schema("dstr.Actuation", {"seq": _INT, "t": _NUM, "u": _NUM, "meas_recv_ns": _INT, "step_ns": _INT,
+                                      "send_ns": _INT},
+                   "Control u_k (controller -> plant); meas_recv_ns is when the controller got measurement k."),
+    "tele": _schema("dstr.Telemetry", {"seq": _INT, "t": _NUM, "r": _NUM, "xm1": _NUM, "xm2": _NUM,
+                                       "theta1": _NUM, "theta2": _NUM, "theta_r": _NUM, "send_ns": _INT},
+                    "Controller internals at sample k: command, model state, gains before the update."),
+    "end": _schema("dstr.End", {"seq": _INT, "status": _INT, "send_ns": _INT},
+                   "End of run from the plant (status 0 complete, 1 controller lost, 2 interrupted)."),
+    "rejected": _schema("dstr.Rejected", {"reason": {"type": "string"}, "channel": {"type": "string"},
+                                          "length": _INT, "hex": {"type": "string"}},
+                        "A frame that failed validation (never reached the controller or the plant)."),
+}
+
+
+def versions() -> dict:
+    """Versions of dstr and the libraries a log depends on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("dstr", "numpy", "scipy", "numba", "eclipse-zenoh", "python-can", "mcap", "cantools"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+class LogWriter:
+    """MCAP writer with small chunks, flushed on a timer so a SIGKILL loses little.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (a ``.mcap``).
+    chunk_size : int
+        Chunk size target (bytes).
+    """
+
+    def __init__(self, path, chunk_size: int = 32 * 1024) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._w.start(profile="", library="dstr")
+        self._ids = {}
+        for key, topic in TOPICS.items():
+            sid = self._w.register_schema(SCHEMAS[key]["title"], "jsonschema", json.dumps(SCHEMAS[key]).encode())
+            self._ids[key] = self._w.register_channel(topic, "json", sid, metadata={})
+        self.counts = {k: 0 for k in TOPICS}
+        self._closed = False
+
+    def metadata(self, name: str, data: dict) -> None:
+        """Write a metadata record (values become strings)."""
+        self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+        self._f.flush()
+
+    def write(self, key: str, body: dict, log_time: int, publish_time: int, seq: int) -> None:
+        """Append one message on channel ``key``."""
+        self._w.add_message(self._ids[key], log_time=log_time, data=json.dumps(body).encode(),
+                            publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
+        self.counts[key] += 1
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the file."""
+        self._w.flush()
+
+    def close(self) -> None:
+        """Write the summary and footer (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._w.finish()
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass
+class LogData:
+    """Everything in a log, grouped by channel key; messages are dicts in log order.
+
+    ``complete`` is False when the file had no valid footer (the recorder was
+    killed) and was read by the recovering stream reader; ``error`` says
+    where reading stopped.
+    """
+
+    messages: dict
+    log_times: dict
+    metadata: dict
+    complete: bool
+    error: str = ""
+
+    @property
+    def config(self) -> dict | None:
+        md = self.metadata.get("dstr.config")
+        return json.loads(md["config"]) if md and "config" in md else None
+
+    @property
+    def run(self) -> dict:
+        out = {}
+        for k, v in self.metadata.get("dstr.run", {}).items():
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                out[k] = v  # plain strings (run id, clock) are stored as they are
+        return out
+
+    def by_seq(self, key: str) -> tuple[dict, list[int], list[int]]:
+        """First message per seq, plus the duplicated and missing seqs in 0..max."""
+        first: dict = {}
+        dups = []
+        for m in self.messages.get(key, []):
+            s = m["seq"]
+            if s in first:
+                dups.append(s)
+            else:
+                first[s] = m
+        if not first:
+            return first, dups, []
+        hi = max(first)
+        missing = [s for s in range(hi + 1) if s not in first]
+        return first, dups, missing
+
+
+def read_log(path) -> LogData:
+    """Read a log; a file without a footer is recovered up to its last complete record.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file.
+    """
+    from mcap.records import Channel as McChannel
+    from mcap.records import Footer, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"log not found: {path}")
+    topic_key = {v: k for k, v in TOPICS.items()}
+    chan: dict = {}
+    msgs: dict = {k: [] for k in TOPICS}
+    times: dict = {k: [] for k in TOPICS}
+    meta: dict = {}
+    complete = False
+    err = ""
+    with open(path, "rb") as f:
+        reader = StreamReader(f, record_size_limit=1 << 28)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, McChannel):
+                    chan[rec.id] = topic_key.get(rec.topic)
+                elif isinstance(rec, Message):
+                    key = chan.get(rec.channel_id)
+                    if key is not None:
+                        msgs[key].append(json.loads(rec.data))
+                        times[key].append(rec.log_time)
+                elif isinstance(rec, Metadata):
+                    meta[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Footer):
+                    complete = True
+        except Exception as exc:  # truncated tail: keep everything read so far
+            err = f"{type(exc).__name__}: {exc}"
+    return LogData(msgs, {k: np.array(v, dtype=np.int64) for k, v in times.items()}, meta, complete, err)
+
+
+@dataclass
+class LogArrays:
+    """Per-sample arrays for the samples present on all three loop channels (k = 0..n-1).
+
+    ``n`` is the length of the gap-free prefix; gaps and duplicates are listed per channel.
+    """
+
+    n: int
+    x: np.ndarray
+    u: np.ndarray
+    r: np.ndarray
+    xm: np.ndarray
+    theta: np.ndarray
+    meas: list
+    act: list
+    tele: list
+    act_log_ns: np.ndarray
+    duplicates: dict = field(default_factory=dict)
+    missing: dict = field(default_factory=dict)
+
+
+def log_arrays(L: LogData) -> LogArrays:
+    """Assemble the loop's trajectories from a log (first copy of each seq wins)."""
+    per = {}
+    dups, missing = {}, {}
+    for key in ("meas", "act", "tele"):
+        first, d, mi = L.by_seq(key)
+        per[key] = first
+        dups[key] = d
+        missing[key] = mi
+    n = 0
+    while n in per["meas"] and n in per["act"] and n in per["tele"]:
+        n += 1
+    meas = [per["meas"][k] for k in range(n)]
+    act = [per["act"][k] for k in range(n)]
+    tele = [per["tele"][k] for k in range(n)]
+    # log_time of the first copy of each actuation
+    times = {}
+    for m, t in zip(L.messages["act"], L.log_times["act"]):
+        times.setdefault(m["seq"], int(t))
+    return LogArrays(
+        n=n,
+        x=np.array([[m["x1"], m["x2"]] for m in meas], dtype=float).reshape(n, 2),
+        u=np.array([m["u"] for m in act], dtype=float),
+        r=np.array([m["r"] for m in tele], dtype=float),
+        xm=np.array([[m["xm1"], m["xm2"]] for m in tele], dtype=float).reshape(n, 2),
+        theta=np.array([[m["theta1"], m["theta2"], m["theta_r"]] for m in tele], dtype=float).reshape(n, 3),
+        meas=meas, act=act, tele=tele,
+        act_log_ns=np.array([times[k] for k in range(n)], dtype=np.int64),
+        duplicates=dups, missing=missing,
+    )
+
+
+__all__ += ["LogArrays", "log_arrays"]

@@ -1,0 +1,204 @@
+"""`dstr report LOG.mcap`: a run's summary, plots and seed-format CSV, from its log alone."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from dstr.analysis import closed_loop_metrics
+from dstr.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, emit
+from dstr.config import config_from_dict, validate
+from dstr.mcaplog import LogArrays, log_arrays, read_log
+from dstr.system import build_system
+
+__all__ = ["cmd_report", "latency_stats", "report_log"]
+
+
+def latency_stats(ns: np.ndarray) -> dict:
+    """p50 / p99 / max of a latency sample (s); empty -> None."""
+    v = np.asarray(ns, dtype=float) * 1e-9
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "p50_s": None, "p99_s": None, "max_s": None}
+    return {"n": int(v.size), "p50_s": float(np.percentile(v, 50)), "p99_s": float(np.percentile(v, 99)),
+            "max_s": float(v.max())}
+
+
+def _hops(a: LogArrays) -> dict:
+    meas_send = np.array([m["send_ns"] for m in a.meas], dtype=np.int64)
+    recv = np.array([m["meas_recv_ns"] for m in a.act], dtype=np.int64)
+    act_send = np.array([m["send_ns"] for m in a.act], dtype=np.int64)
+    step = np.array([m["step_ns"] for m in a.act], dtype=np.int64)
+    out = {
+        "plant_to_controller": latency_stats(recv - meas_send),
+        "controller_step": latency_stats(step),
+        "controller_in_to_out": latency_stats(act_send - recv),
+        "controller_to_recorder": latency_stats(a.act_log_ns - act_send),
+        "sensor_to_actuator_send": latency_stats(act_send - meas_send),
+    }
+    prev = np.array([m.get("prev_act_recv_ns", 0) for m in a.meas[1:]], dtype=np.int64)
+    if prev.size and np.all(prev > 0):
+        out["controller_to_plant"] = latency_stats(prev - act_send[: prev.size])
+        out["sensor_to_actuator"] = latency_stats(prev - meas_send[: prev.size])
+    return out
+
+
+def report_log(path) -> tuple[dict, object, LogArrays, np.ndarray]:
+    """Analyse a log: (summary dict, system, arrays, V)."""
+    L = read_log(path)
+    cfg_d = L.config
+    if cfg_d is None:
+        raise ValueError(f"{path}: no dstr.config metadata record (not a dstr log, or truncated before it)")
+    cfg = config_from_dict(cfg_d)
+    validate(cfg)
+    sys_ = build_system(cfg)
+    a = log_arrays(L)
+    summary = {
+        "log": str(path),
+        "complete_file": L.complete,
+        "read_error": L.error or None,
+        "run": L.run,
+        "messages": {k: len(v) for k, v in L.messages.items()},
+        "duplicates": {k: len(v) for k, v in a.duplicates.items()},
+        "missing": {k: len(v) for k, v in a.missing.items()},
+        "missing_first": {k: v[:10] for k, v in a.missing.items() if v},
+        "rejected": _count(r["reason"] for r in L.messages.get("rejected", [])),
+        "samples": a.n,
+        "expected_samples": sys_.N + 1,
+        "theta_star": [float(v) for v in sys_.theta_star],
+    }
+    V = np.zeros(0)
+    if a.n:
+        lim = cfg.limits
+        m, V = closed_loop_metrics(a.x, a.xm, a.theta, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
+                                   lim.x_bound, lim.theta_bound)
+        summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
+                        "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
+                        "latency": _hops(a)})
+        if a.n < sys_.N + 1:
+            summary["note"] = (f"log holds samples 0..{a.n - 1} of 0..{sys_.N}; metrics (tail window "
+                               f"included) are over the samples present")
+    ends = L.messages.get("end", [])
+    summary["end_status"] = ends[0]["status"] if ends else None
+    return summary, sys_, a, V
+
+
+def _count(items) -> dict:
+    out: dict = {}
+    for i in items:
+        out[i] = out.get(i, 0) + 1
+    return out
+
+
+def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
+    """The seed's CSV format from a log."""
+    from dstr.continuous import CSV_HEADER
+
+    t = np.arange(a.n) * sys_.h
+    e = a.x - a.xm
+    vdot = -np.einsum("ni,ij,nj->n", e, sys_.design.Q, e)
+    cols = np.column_stack([t, a.r, a.x, a.xm, e, a.theta, a.u, V, vdot])
+    np.savetxt(path, cols, delimiter=",", header=CSV_HEADER, comments="", fmt="%.17g")
+
+
+def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None) -> list[str]:
+    """PNG plots: states, tracking error, gains with theta*, V, latency histogram."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = np.arange(a.n) * sys_.h
+    files = []
+
+    def save(fig, name):
+        p = out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        files.append(str(p))
+
+    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for i in range(2):
+        ax[i].plot(t, a.x[:, i], label=f"plant x{i + 1}")
+        ax[i].plot(t, a.xm[:, i], "--", label=f"model xm{i + 1}")
+        ax[i].legend(loc="upper right")
+        ax[i].grid(True)
+    ax[1].set_xlabel("t (s)")
+    save(fig, "states.png")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    e = a.x - a.xm
+    ax.plot(t, e[:, 0], label="e1")
+    ax.plot(t, e[:, 1], label="e2")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("tracking error")
+    ax.grid(True)
+    ax.legend()
+    save(fig, "tracking_error.png")
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = ("theta1_hat", "theta2_hat", "theta_r_hat")
+    for i in range(3):
+        (ln,) = ax.plot(t, a.theta[:, i], label=names[i])
+        ax.axhline(sys_.theta_star[i], color=ln.get_color(), ls=":", lw=1)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("gain (dotted: theta*)")
+    ax.grid(True)
+    ax.legend()
+    save(fig, "gains.png")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, V)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("V")
+    ax.grid(True)
+    save(fig, "lyapunov.png")
+    meas_send = np.array([m["send_ns"] for m in a.meas], dtype=np.int64)
+    recv = np.array([m["meas_recv_ns"] for m in a.act], dtype=np.int64)
+    act_send = np.array([m["send_ns"] for m in a.act], dtype=np.int64)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for lab, v in (("plant->controller", recv - meas_send), ("controller in->out", act_send - recv),
+                   ("sensor->actuation sent", act_send - meas_send)):
+        us = v * 1e-3
+        if us.size:
+            ax.hist(us, bins=100, range=(0, float(np.percentile(us, 99.5)) * 1.2 + 1), histtype="step", label=lab)
+    ax.set_xlabel("latency (us)")
+    ax.set_ylabel("samples")
+    ax.legend()
+    ax.grid(True)
+    save(fig, "latency.png")
+    return files
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    if not Path(args.log).is_file():
+        print(f"dstr report: log not found: {args.log}", file=__import__("sys").stderr)
+        return EXIT_USAGE
+    summary, sys_, a, V = report_log(args.log)
+    if args.csv and a.n:
+        write_csv(args.csv, sys_, a, V)
+        summary["csv"] = args.csv
+    if args.plots and a.n:
+        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"))
+
+    def human() -> str:
+        s = summary
+        lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
+                 f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of {s['expected_samples']}",
+                 f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
+        if s["rejected"]:
+            lines.append(f"  rejected frames {s['rejected']}")
+        if "theta_final" in s:
+            lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
+                      "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),
+                      "  Max sampled increase of V: " + ("n/a" if s["max_dV"] is None else f"{s['max_dV']:.6e}")]
+            for hop, st in s["latency"].items():
+                if st["n"]:
+                    lines.append(f"  latency {hop:<24} p50 {st['p50_s'] * 1e6:8.1f} us  p99 {st['p99_s'] * 1e6:8.1f} us"
+                                 f"  max {st['max_s'] * 1e6:8.1f} us")
+        return "\n".join(lines)
+
+    emit(summary, args.json, human)
+    return EXIT_OK if a.n else EXIT_FAIL
