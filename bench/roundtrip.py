@@ -21,10 +21,12 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-try:
-    import bus  # noqa: F401
-except ImportError:  # run from a checkout without installing
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+_HERE = Path(__file__).resolve().parent
+# Run as a script, bench/ is first on sys.path, where sibling modules (e.g.
+# bench/logging.py) would shadow the standard library; put the checkout
+# root there instead (it also makes `bus` importable uninstalled).
+if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
+    sys.path[0] = str(_HERE.parent)
 
 from bus.ports import free_tcp_port, free_udp_port, unixsock_endpoint
 from bus.roundtrip import measure_roundtrip

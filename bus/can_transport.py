@@ -18,13 +18,18 @@ Quirks.  A udp_multicast bus hears its own frames, and every bus bound to
 the same UDP port hears every group joined on that port, so runs must use
 distinct ports (:func:`bus.ports.free_udp_port`) and receivers filter by
 CAN id here and by run tag in the codec.  python-can's udp_multicast needs
-``msgpack`` (the ``python-can[multicast]`` extra).  socketcan is opened
-with ``receive_own_messages=False``, so there an endpoint does not hear
-itself.
+``msgpack`` (the ``python-can[multicast]`` extra).  python-can binds the
+socket to ``[::]:<port>``, so unicast UDP sent to that port from the
+network would reach it too; it only ever sends to the group, and every
+frame is still checked by CAN id here and by length, version and run tag
+in the codec.  The receive buffer is raised to 1 MiB (the default held
+~170 frames).  socketcan is opened with ``receive_own_messages=False``, so
+there an endpoint does not hear itself.
 """
 
 from __future__ import annotations
 
+import socket
 import time
 
 import can
@@ -48,6 +53,9 @@ CHANNEL_BY_CAN_ID: dict[int, Channel] = {v: k for k, v in CAN_ID_BY_CHANNEL.item
 
 # Bound on one blocking send [s]; a local socket send never needs more.
 _SEND_TIMEOUT_S = 1.0
+# Receive buffer asked for [bytes]: the 208 KiB default holds only ~170
+# frames, so a reader that stalls briefly (a recorder) lost frames.
+_RCVBUF_BYTES = 1 << 20
 
 
 def bus_kwargs(settings: CanSettings) -> dict:
@@ -89,6 +97,18 @@ def bus_kwargs(settings: CanSettings) -> dict:
     }
 
 
+def _grow_rcvbuf(fd: int) -> None:
+    """Enlarge a socket's receive buffer (best effort; capped by rmem_max)."""
+    if fd < 0:
+        return
+    # fromfd duplicates the descriptor: python-can keeps owning its socket.
+    with socket.fromfd(fd, socket.AF_INET6, socket.SOCK_DGRAM) as dup:
+        try:
+            dup.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+        except OSError:
+            pass
+
+
 class CanTransport(Transport):
     """Endpoint on a python-can bus.
 
@@ -118,6 +138,8 @@ class CanTransport(Transport):
             raise TransportError(
                 f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}"
             ) from exc
+        if self.settings.interface == "udp_multicast":
+            _grow_rcvbuf(self._bus.fileno())
 
     def _close(self) -> None:
         bus, self._bus = self._bus, None

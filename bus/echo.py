@@ -76,6 +76,11 @@ def serve_echo(transport: Transport, run_tag: int, max_seconds: float,
                 break
             continue
         if rx.channel is Channel.END:
+            try:
+                codec.decode(rx.data, run_tag)
+            except CodecError as exc:
+                rejected[exc.kind_name] = rejected.get(exc.kind_name, 0) + 1
+                continue
             got_end = True
             break
         t0 = time.perf_counter_ns()
@@ -228,7 +233,8 @@ class PeerProcess:
     def __init__(self, role: str, settings: TransportSettings, run_id: str,
                  extra_args: tuple[str, ...] | list[str] = ()) -> None:
         self.cmd = [
-            sys.executable, "-m", "bus.echo", role,
+            # -P: no cwd on sys.path, so stray files there cannot shadow modules.
+            sys.executable, "-P", "-m", "bus.echo", role,
             "--settings", json.dumps(settings_to_dict(settings)),
             "--run-id", run_id, *extra_args,
         ]
@@ -270,7 +276,7 @@ class PeerProcess:
             if not self._read_line(deadline - time.monotonic()):
                 err = self._stderr_tail()
                 self.kill()
-                raise TransportError(f"peer {self.cmd[3]} not ready: {err}")
+                raise TransportError(f"peer {self.cmd[4]} not ready: {err}")
         return self
 
     def _read_line(self, timeout: float) -> bool:
@@ -327,7 +333,7 @@ class PeerProcess:
                 except subprocess.TimeoutExpired:
                     pass
                 return summary
-        raise TransportError(f"peer {self.cmd[3]} gave no summary: {self._stderr_tail()}")
+        raise TransportError(f"peer {self.cmd[4]} gave no summary: {self._stderr_tail()}")
 
     def kill(self) -> None:
         """Kill the child if still running and reap it (idempotent)."""

@@ -4,11 +4,16 @@ A transport moves opaque frames (see :mod:`bus.codec`) on four channels.
 Semantics shared by all backends:
 
 * ``recv`` returns only frames of channels in ``subscribe``, including
-  frames this endpoint sent itself on such a channel (Zenoh, CAN and the
-  in-process hub all behave so; the processes of the loop never subscribe
-  to a channel they send on).
-* Delivery is best effort and in order per sender on loopback; nothing
-  is retried above the backend.
+  frames this endpoint sent itself on such a channel (Zenoh, udp_multicast
+  and the in-process hub behave so; socketcan does not loop a socket's own
+  frames back).  The processes of the loop never subscribe to a channel
+  they send on, so this never matters to them.
+* Frames of one sender arrive in send order, across all channels (an END
+  never overtakes the frames sent before it); frames of different senders
+  are not ordered with respect to each other.  Nothing is retried above
+  the backend: a frame lost by the backend stays lost (Zenoh blocks rather
+  than drop; udp_multicast drops only when a receive buffer of ~1 MiB
+  overflows).
 * ``open`` is idempotent; ``close`` is idempotent and safe before ``open``;
   a closed transport cannot be reopened.
 """

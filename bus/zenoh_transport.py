@@ -15,6 +15,13 @@ background (the session open then takes about 0.5 s longer), and a pair
 that dials each other ends up with one link.  Prefer per-run unix sockets
 (``unixsock-stream/<dir>/<name>.sock``, supported by this wheel; see
 :func:`bus.ports.unixsock_endpoint`) over ``tcp/127.0.0.1:<port>``.
+
+Delivery.  Publishers use ``CongestionControl.BLOCK``: the default DROP
+gives up after about 1 ms of a full queue, which lost bursts of frames when
+the CPU was busy (seen on this 2-core host); BLOCK waits, and Zenoh closes
+the link if it stays blocked (``wait_before_close``, 5 s by default).  One
+wildcard subscriber per endpoint keeps a sender's frames in order across
+channels; a subscriber per channel let an END overtake the last TELE.
 """
 
 from __future__ import annotations
@@ -204,17 +211,27 @@ class ZenohTransport(Transport):
             _remove_stale_socket(ep)
         try:
             self._session = zenoh.open(cfg)
-            put = self._queue.put
-            for ch in self.subscribe:
-                def on_sample(sample, _ch=ch, _put=put, _now=time.time_ns):
-                    _put((_ch, sample.payload.to_bytes(), _now()))
-                self._subscribers.append(
-                    self._session.declare_subscriber(self.key_expr(ch), on_sample))
+            if self.subscribe:
+                # One wildcard subscriber for the run: separate subscribers
+                # deliver independently, which reorders frames across
+                # channels (an END overtaking the last TELE was seen here).
+                by_key = {self.key_expr(ch): ch for ch in self.subscribe}
+                put, get = self._queue.put, by_key.get
+
+                def on_sample(sample, _now=time.time_ns):
+                    ch = get(str(sample.key_expr))
+                    if ch is not None:
+                        put((ch, sample.payload.to_bytes(), _now()))
+
+                self._subscribers.append(self._session.declare_subscriber(
+                    f"{self.settings.key_prefix}/{self.run_id}/*", on_sample))
             # One publisher per channel, declared up front and reused;
-            # express skips batching (one frame per control step).
+            # express skips batching (one frame per control step), BLOCK
+            # waits for queue room instead of dropping (see module doc).
             for ch in Channel:
                 self._publishers[ch] = self._session.declare_publisher(
-                    self.key_expr(ch), express=True)
+                    self.key_expr(ch), express=True,
+                    congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
 

@@ -6,8 +6,9 @@ off, keys scoped by the run id; CAN over udp_multicast uses an
 interface-local ff11:: group with hop limit 0 on a port of its own.
 
 Zenoh topology: with gossip off a peer only hears the peers it is linked to,
-so the recorder (started first) listens, the plant listens and connects to
-the recorder, and the controller listens and connects to both. A config that sets ``listen``/``connect``
+so every process listens on its own endpoint and the launcher starts them
+in the order recorder, controller, plant, each dialling the ones already up
+(the controller dials the recorder; the plant dials both). A config that sets ``listen``/``connect``
 (a zenohd router, or remote hosts) is used as written for every process.
 """
 
@@ -56,13 +57,13 @@ def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
         ep_p, ep_c, ep_r = (f"unixsock-stream/{run_dir / n}" for n in ("p.sock", "c.sock", "r.sock"))
     else:
         ep_p, ep_c, ep_r = (f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(3))
-    # The recorder starts first and listens; the others link to it when they open,
-    # so it hears every frame from the first measurement on.
+    # Start order is recorder, controller, plant, and each dials only endpoints that
+    # already listen, so every link is up when the plant sends its first frame.
     rec = (ep_r,) if record else ()
     return {
         "record": ZenohSettings(listen=(ep_r,), **common),
-        "plant": ZenohSettings(listen=(ep_p,), connect=rec, **common),
-        "controller": ZenohSettings(listen=(ep_c,), connect=(ep_p,) + rec, **common),
+        "controller": ZenohSettings(listen=(ep_c,), connect=rec, **common),
+        "plant": ZenohSettings(listen=(ep_p,), connect=(ep_c,) + rec, **common),
     }
 
 

@@ -80,8 +80,8 @@ class RunOutcome:
 
 def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | None, dict]:
     """Metrics of a bus run from the two sides' per-sample records (the one metrics module)."""
-    if plant is None or ctrl is None:
-        return None, {}
+    if plant is None or ctrl is None or "u" not in plant:
+        return None, {}  # real-time runs are summarised by dstr.realtime
     n = int(min(plant["steps"], ctrl["steps"]))
     if n == 0:
         return None, {}
@@ -156,12 +156,14 @@ def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
             th.join(timeout=cfg.run.peer_timeout_s + 5.0)
     import dataclasses
 
-    conv = lambda r: {f.name: getattr(r, f.name) for f in dataclasses.fields(r)}
+    def conv(r):
+        names = [f.name for f in dataclasses.fields(r)] if dataclasses.is_dataclass(r) else r.__slots__
+        return {n: getattr(r, n) for n in names}
     return conv(results["plant"]), conv(results["controller"]), {}
 
 
 def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool = True,
-        keep_dir: bool = False) -> RunOutcome:
+        keep_dir: bool = False, on_spawn=None) -> RunOutcome:
     """Run one lockstep experiment over the configured transport.
 
     Parameters
@@ -172,6 +174,9 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         MCAP path; default ``<run.log_dir>/<run_id>.mcap`` when recording.
     record : bool
         Start the MCAP recorder process.
+    on_spawn : callable, optional
+        ``on_spawn(role, popen)`` after each child starts (tests use it to
+        inject faults).
     """
     sys_ = build_system(cfg)
     run_id = new_run_id()
@@ -202,8 +207,14 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
                 _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
                 stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
             )
-            if role == "record" and not _wait_file(Path(str(out) + ".ready"), procs[role], cfg.run.startup_timeout_s):
-                raise RuntimeError("the MCAP recorder did not start:\n" + _tail(run_dir / "record.err"))
+            if on_spawn is not None:
+                on_spawn(role, procs[role])
+            if role in ("record", "controller") and not _wait_file(Path(str(out) + ".ready"), procs[role],
+                                                                   cfg.run.startup_timeout_s):
+                # the child failed or hung before opening its transport: stop everything and say why
+                for p in procs.values():
+                    _stop(p, 2.0)
+                break
         exits = _supervise(procs, cfg)
         wall = time.perf_counter() - t0
         res = {}
@@ -270,6 +281,7 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     loop_exits = [exits.get(r) for r in ("plant", "controller")]
     if plant is None or ctrl is None:
         status = "failed"
+        statuses = [s for s in statuses if s]
     elif "interrupted" in statuses:
         status = "interrupted"
     elif any(s != "complete" for s in statuses) or any(c not in (0, None) for c in loop_exits):
@@ -283,6 +295,8 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
         msgs.setdefault("record", f"recorder exited with {exits['record']}")
     steps = int(plant["steps"]) if plant else 0
     pw = float(plant["wall_s"]) if plant else 0.0
+    if ctrl and "cycles" in ctrl:
+        steps = int(ctrl["cycles"])
     counters = {}
     for name, d in (("plant", plant), ("controller", ctrl)):
         if d and d.get("counters"):

@@ -38,12 +38,13 @@ def exit_code_for(status: str) -> int:
 def save_result(path: str | Path, result) -> None:
     """Write a service result dataclass as ``.npz`` (arrays) plus a JSON ``meta`` entry."""
     arrays, meta = {}, {}
-    for f in dataclasses.fields(result):
-        v = getattr(result, f.name)
+    names = [f.name for f in dataclasses.fields(result)] if dataclasses.is_dataclass(result) else result.__slots__
+    for name in names:
+        v = getattr(result, name)
         if isinstance(v, np.ndarray):
-            arrays[f.name] = v
+            arrays[name] = v
         else:
-            meta[f.name] = v
+            meta[name] = v
     tmp = Path(str(path) + ".tmp.npz")
     np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
     tmp.replace(path)  # atomic: a reader never sees half a result
@@ -64,6 +65,24 @@ def load_result(path: str | Path) -> dict:
     return out
 
 
+def _realtime_hygiene(cfg) -> None:
+    """CPU affinity and SCHED_FIFO from config where permitted (warn and go on where not)."""
+    import os
+
+    if cfg.run.cpu_affinity:
+        try:
+            os.sched_setaffinity(0, set(cfg.run.cpu_affinity))
+        except (OSError, ValueError) as exc:
+            print(f"dstr controller: warning: cannot set CPU affinity {list(cfg.run.cpu_affinity)}: {exc}",
+                  file=sys.stderr)
+    if cfg.run.sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        except (OSError, AttributeError) as exc:
+            print(f"dstr controller: warning: SCHED_FIFO not permitted here ({exc}); running SCHED_OTHER",
+                  file=sys.stderr)
+
+
 def _install_stop(service) -> None:
     def handler(signum, frame):
         service.request_stop()
@@ -76,6 +95,12 @@ def make_plant_service(cfg, transport, run_id):
     from plant_sim.service import PlantService
 
     sys_ = build_system(cfg)
+    if cfg.run.mode == "realtime":
+        from plant_sim.realtime import RealtimePlant
+
+        return RealtimePlant(sys_.plant, cfg.simulation.h, cfg.simulation.tau, cfg.plant.x0, transport,
+                             run_tag_for(run_id), sys_.N, timeout_periods=cfg.run.timeout_periods,
+                             startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action)
     return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), sys_.N,
                         peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
                         retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action)
@@ -90,6 +115,13 @@ def make_controller_service(cfg, transport, run_id):
     # The controller is built from the design alone: reference model, Q, Gamma, sgn(b).
     a = cfg.adaptation
     kernel = DirectSTR(design_from_config(cfg), cfg.simulation.h, a.theta0, a.xm0)
+    if cfg.run.mode == "realtime":
+        from controller.realtime import RealtimeController
+
+        return RealtimeController(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
+                                  n_samples(cfg.simulation.duration, cfg.simulation.h) + 1,
+                                  late_fraction=cfg.run.late_fraction, timeout_periods=cfg.run.timeout_periods,
+                                  startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound)
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                              n_samples(cfg.simulation.duration, cfg.simulation.h),
                              peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s)
@@ -116,6 +148,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)
         _install_stop(service)
+        if role == "controller" and cfg.run.mode == "realtime":
+            _realtime_hygiene(cfg)
+        if args.out:
+            Path(str(args.out) + ".ready").write_text("ready")
         result = service.run()
     if args.out:
         save_result(args.out, result)

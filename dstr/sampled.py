@@ -24,11 +24,12 @@ from numba import njit, prange
 
 from controller.command import command_value
 from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_step
-from dstr.analysis import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value, tail_start
-from dstr.system import System, build_system, design_from_config, n_samples
+from dstr.analysis import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
+from dstr.system import System, design_from_config, n_samples
 from plant_sim.exact import NPCOEF, build_plant_coefficients, plant_step
 
-__all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES"]
+__all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES",
+           "SERIAL_MAX_SAMPLES"]
 
 #: Columns of a recorded trajectory.
 REC_COLUMNS = ("t", "r", "x1", "x2", "xm1", "xm2", "th1", "th2", "thr", "u", "V")
@@ -101,21 +102,44 @@ def _run_lane(c, st, pc, x, line, m, ck, cp, rtab, use_tab, N, h, P, Ginv, absb,
     return N + 1, False
 
 
+@njit(cache=True, nogil=True)
+def _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
+                EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy):
+    """Lane i of a batch: pick its rows and run the shared lane function."""
+    j = REFIDX[i]
+    use = j >= 0
+    jj = j if use else 0
+    q = RIDX[i]
+    tab = q >= 0
+    qq = q if tab else 0
+    s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
+                     GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
+    STEPS[i] = s
+    DIV[i] = d
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _run_lanes(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
                EREF, REFIDX, ACC, FIN, STEPS, DIV):
     dummy = np.zeros((1, _NREC))
     for i in prange(C.shape[0]):
-        j = REFIDX[i]
-        use = j >= 0
-        jj = j if use else 0
-        q = RIDX[i]
-        tab = q >= 0
-        qq = q if tab else 0
-        s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
-                         GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
-        STEPS[i] = s
-        DIV[i] = d
+        _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
+                    EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy)
+
+
+@njit(cache=True, nogil=True)
+def _run_lanes_serial(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
+                      EREF, REFIDX, ACC, FIN, STEPS, DIV):
+    dummy = np.zeros((1, _NREC))
+    for i in range(C.shape[0]):
+        _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
+                    EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy)
+
+
+#: Batches smaller than this many samples (or of one lane) run on the calling
+#: thread: a parallel region costs more than it saves there, and far more when
+#: the other core is busy (an OpenMP barrier then waits for a descheduled thread).
+SERIAL_MAX_SAMPLES = 200_000
 
 
 @dataclass(frozen=True)
@@ -166,11 +190,22 @@ class SampledRun:
 
 @dataclass(frozen=True)
 class BatchResult:
-    """Per-lane results of :func:`run_batch`."""
+    """Per-lane results of :func:`run_batch`, in the order of ``lanes``.
+
+    Attributes
+    ----------
+    lanes : tuple of Lane
+    metrics : tuple of Metrics
+    final : (L, 7) ndarray
+        x1, x2, xm1, xm2, th1, th2, thr at the last sample reached (before its
+        gain update), i.e. row ``steps - 1`` of a :func:`run_single` record.
+    steps : (L,) ndarray of int
+        Samples processed per lane.
+    """
 
     lanes: tuple[Lane, ...]
     metrics: tuple[Metrics, ...]
-    final: np.ndarray  # (L, 7): x1, x2, xm1, xm2, th1, th2, thr at the last sample reached
+    final: np.ndarray
     steps: np.ndarray
 
 
@@ -373,7 +408,8 @@ def run_batch(sys: System, lanes, duration: float | None = None,
     DIV = np.zeros(L, dtype=np.bool_)
     o = order
     acc_o, fin_o, steps_o, div_o = ACC[o], FIN[o], STEPS[o], DIV[o]
-    _run_lanes(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
+    runner = _run_lanes_serial if (L == 1 or int(NN.sum()) + L < SERIAL_MAX_SAMPLES) else _run_lanes
+    runner(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
                GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o],
                acc_o, fin_o, steps_o, div_o)
     ACC[o], FIN[o], STEPS[o], DIV[o] = acc_o, fin_o, steps_o, div_o
@@ -381,3 +417,132 @@ def run_batch(sys: System, lanes, duration: float | None = None,
         acc_finish(ACC[i], FIN[i, 4:7], bool(DIV[i]), int(STEPS[i]), REFIDX[i] >= 0) for i in range(L)
     )
     return BatchResult(lanes, metrics, FIN, STEPS)
+
+
+# --------------------------------------------------------------------------- one-step analysis
+
+
+@dataclass(frozen=True)
+class OneStep:
+    """The one-step Lyapunov analysis of docs/sampled_data.md along a recorded run.
+
+    For k = 0..N-1 (tau = 0, no normalisation):
+    ``V_k+1 - V_k = -h e_k'Q e_k + R_k`` with
+
+    Attributes
+    ----------
+    R : (N,) ndarray
+        Measured remainder ``V_k+1 - V_k + h e_k'Q e_k``.
+    R_identity : (N,) ndarray
+        The remainder from the exact identity (5 terms, eq. (R) of the doc).
+    bound : (N,) ndarray
+        The derived bound beta_k >= |R_k| (exact matrix norms), eq. (B).
+    majorant : (N,) ndarray
+        The explicit O(h^2) majorant h^2 C_k >= beta_k, eq. (C).
+    leading : (N,) ndarray
+        The leading term h^2 rho_k of R_k, eq. (L); R_k - h^2 rho_k = O(h^3).
+    slack : (N,) ndarray
+        Rounding allowance added to the comparison, 64 eps (|V_k| + |V_k+1|).
+    h : float
+        Sample period (s).
+    """
+
+    R: np.ndarray
+    R_identity: np.ndarray
+    bound: np.ndarray
+    majorant: np.ndarray
+    leading: np.ndarray
+    slack: np.ndarray
+    h: float
+
+    @property
+    def ratio(self) -> float:
+        """max_k |R_k| / bound_k (<= 1 if the bound holds; how tight it is)."""
+        return float(np.max(np.abs(self.R) / self.bound))
+
+
+def one_step_remainder(sys: System, run: SampledRun) -> OneStep:
+    """Measure the remainder R_k of the sampled V increment and evaluate its bounds.
+
+    Parameters
+    ----------
+    sys : System
+        The system ``run`` was made with (Gamma scale 1).
+    run : SampledRun
+        From :func:`run_single` with ``tau = 0`` that did not diverge.
+
+    Notes
+    -----
+    Validation-side analysis (it uses theta* and the plant): see
+    docs/sampled_data.md for the derivation and the notation.
+    """
+    from controller.design import B_INPUT
+    from controller.zoh import zoh
+
+    if run.tau != 0.0:
+        raise ValueError(f"the one-step analysis is for tau = 0, got tau = {run.tau!r}")
+    if run.metrics.diverged:
+        raise ValueError("the one-step analysis needs a run that did not diverge")
+    if sys.design.normalise:
+        raise ValueError("the one-step analysis covers the unnormalised law (adaptation.normalise = false)")
+    h = run.h
+    d, p = sys.design, sys.plant
+    P, Q, G, Am, B = d.P, d.Q, d.Gamma, d.Am, B_INPUT
+    A = p.A
+    b = p.b
+    ts = sys.theta_star
+    thx = ts[0:2]
+    e = run.e
+    th = run.theta
+    x = run.x
+    r = run.col("r")
+    u = run.u
+    V = run.V
+    phi = np.column_stack([x, r])
+    nu = np.einsum("ni,ni->n", th - ts, phi)
+    s = e @ (P @ B)
+    f = x @ A.T + np.outer(u, p.B)
+    # Exact one-interval matrices (the one ZOH helper): F, g from (Am, B); M from the
+    # augmented pair ([[Am, B thx'], [0, A]], [0; I]) whose held-input response is [M f; S(h) f].
+    F, g = zoh(Am, B, h)
+    Aaug = np.zeros((4, 4))
+    Aaug[0:2, 0:2] = Am
+    Aaug[0:2, 2:4] = np.outer(B, thx)
+    Aaug[2:4, 2:4] = A
+    Baug = np.zeros((4, 2))
+    Baug[2:4, :] = np.eye(2)
+    M = zoh(Aaug, Baug, h)[1][0:2, :]
+    D1 = F.T @ P @ F - P + h * Q
+    c2 = F.T @ P @ g - h * (P @ B)
+    FPM = F.T @ P @ M
+    eQe = np.einsum("ni,ij,nj->n", e, Q, e)
+    phiGphi = np.einsum("ni,ij,nj->n", phi, G, phi)
+    ek, nuk, fk, sk, pk = e[:-1], nu[:-1], f[:-1], s[:-1], phiGphi[:-1]
+    R = V[1:] - V[:-1] + h * eQe[:-1]
+    w = b * np.outer(nuk, g) - b * fk @ M.T
+    R_id = (np.einsum("ni,ij,nj->n", ek, D1, ek) + 2.0 * b * nuk * (ek @ c2)
+            - 2.0 * b * np.einsum("ni,ij,nj->n", ek, FPM, fk)
+            + np.einsum("ni,ij,nj->n", w, P, w) + h * h * abs(b) * sk * sk * pk)
+    n2 = lambda X: float(np.linalg.norm(X, 2))
+    ne = np.linalg.norm(ek, axis=1)
+    nf = np.linalg.norm(fk, axis=1)
+    an = np.abs(nuk)
+    lam = float(np.linalg.eigvalsh(P).max())
+    ab = abs(b)
+    bound = (n2(D1) * ne**2 + 2.0 * ab * an * ne * n2(c2.reshape(2, 1)) + 2.0 * ab * ne * n2(FPM) * nf
+             + lam * b * b * (n2(g.reshape(2, 1)) * an + n2(M) * nf) ** 2 + h * h * ab * sk * sk * pk)
+    km = math.exp(n2(Am) * h)
+    kp = math.exp(n2(A) * h)
+    tx = float(np.linalg.norm(thx))
+    nP, nAm = n2(P), n2(Am)
+    C = (0.5 * km**2 * n2(Am.T @ Q + Q @ Am) * ne**2 + 2.0 * ab * an * ne * nP * nAm * km * (km + 0.5)
+         + ab * ne * km**2 * nP * kp * tx * nf + lam * b * b * km**2 * (an + 0.5 * h * kp * tx * nf) ** 2
+         + ab * sk * sk * pk)
+    rho = (-0.5 * np.einsum("ni,ij,nj->n", ek, Am.T @ Q + Q @ Am, ek)
+           + 2.0 * b * nuk * (ek @ ((Am.T @ P + 0.5 * P @ Am) @ B)) - b * sk * (fk @ thx)
+           + b * b * nuk**2 * float(B @ P @ B) + ab * sk * sk * pk)
+    slack = 64.0 * np.finfo(float).eps * (np.abs(V[1:]) + np.abs(V[:-1]))
+    return OneStep(R, R_id, bound + slack, h * h * C + slack, h * h * rho, slack, h)
+
+
+__all__ += ["OneStep", "one_step_remainder"]

@@ -26,3 +26,24 @@ def seed_sys(seed_cfg):
 def replace_sim(cfg, **kw):
     """A copy of ``cfg`` with [simulation] fields replaced."""
     return dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, **kw))
+
+
+TRANSPORTS = ("inproc", "zenoh", "can")
+CASES = {"seed": dict(), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025)}
+
+
+@pytest.fixture(scope="session")
+def lockstep_runs(seed_cfg, tmp_path_factory):
+    """One lockstep run per (case, transport); the bus runs are recorded to MCAP."""
+    from dstr.config import with_overrides
+    from dstr.launcher import run
+
+    logs = tmp_path_factory.mktemp("logs")
+    out = {}
+    for case, over in CASES.items():
+        for tr in TRANSPORTS:
+            cfg = with_overrides(seed_cfg, transport=tr, **over)
+            rec = tr != "inproc"
+            o = run(cfg, record=rec, log=str(logs / f"{case}-{tr}.mcap") if rec else None)
+            out[case, tr] = (cfg, o)
+    return out

@@ -1,0 +1,176 @@
+"""Closed-loop steps per second: single in-process run, batched lanes, and the seed's way.
+
+    python bench/kernel.py [--json] [--lanes N] [--batch-duration S] [--repeat R]
+
+* ``single``: :func:`dstr.sampled.run_single`, seed config, h = 1 ms, T = 40 s
+  (40,001 closed-loop samples, every one recorded), best of R.
+* ``batch``: :func:`dstr.sampled.run_batch` over N lanes (default 10^4: 100
+  latencies 0..10 ms x 100 Gamma scales 0.5..2 at h = 1 ms), T = 10 s; the
+  figure is config-steps per second of the whole call (setup included).
+* ``baseline``: the seed's Chapter13_Lesson3.py loop body -- a NumPy 7-vector,
+  RK4 at dt = 1 ms, new arrays every step, V and the CSV quantities computed
+  each sample -- measured in this same process.
+
+The machine's load average is printed too: other jobs on the two cores move
+these figures by up to 2x.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# `python bench/NAME.py` puts bench/ first on sys.path, where bench/logging.py
+# would shadow the standard library's logging (numba imports it).
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from dstr.config import load_config
+from dstr.sampled import Lane, run_batch, run_single
+from dstr.system import build_system
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def seed_baseline(sys_, n_steps: int) -> float:
+    """The seed program's main loop, written the seed's way; returns steps per second."""
+    p = sys_.plant
+    wn, zeta = sys_.cfg.reference_model.wn, sys_.cfg.reference_model.zeta
+    P = sys_.design.P
+    B = np.array([0.0, 1.0])
+    Q = np.eye(2)
+    GAMMA = sys_.design.Gamma
+    dt = 0.001
+
+    def reference(t):
+        return 0.8 * np.sin(0.5 * t) + 0.5 * np.sin(1.3 * t) + 0.3 * np.sin(2.1 * t)
+
+    def dynamics(t, z):
+        x = z[0:2]
+        xm = z[2:4]
+        theta_hat = z[4:7]
+        r = reference(t)
+        phi = np.array([x[0], x[1], r], dtype=float)
+        u = float(theta_hat @ phi)
+        x_dot = np.array([x[1], -p.a0 * x[0] - p.a1 * x[1] + p.b * u], dtype=float)
+        xm_dot = np.array([xm[1], -(wn**2) * xm[0] - 2.0 * zeta * wn * xm[1] + (wn**2) * r], dtype=float)
+        e = x - xm
+        scalar_error = float(e @ P @ B)
+        theta_hat_dot = -GAMMA @ phi * scalar_error * np.sign(p.b)
+        return np.concatenate((x_dot, xm_dot, theta_hat_dot))
+
+    def rk4_step(t, z):
+        k1 = dynamics(t, z)
+        k2 = dynamics(t + 0.5 * dt, z + 0.5 * dt * k1)
+        k3 = dynamics(t + 0.5 * dt, z + 0.5 * dt * k2)
+        k4 = dynamics(t + dt, z + dt * k3)
+        return z + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    n = n_steps + 1
+    t = np.linspace(0.0, n_steps * dt, n)
+    z = np.zeros((n, 7))
+    z[0, 0:2] = [0.4, -0.2]
+    theta_star = sys_.theta_star
+    gamma_inv = np.linalg.inv(GAMMA)
+    lyapunov = np.zeros(n)
+    vdot = np.zeros(n)
+    control = np.zeros(n)
+    command = np.zeros(n)
+    t0 = time.perf_counter()
+    for k in range(n):
+        x = z[k, 0:2]
+        xm = z[k, 2:4]
+        theta_hat = z[k, 4:7]
+        e = x - xm
+        theta_tilde = theta_hat - theta_star
+        command[k] = reference(t[k])
+        phi = np.array([x[0], x[1], command[k]])
+        control[k] = float(theta_hat @ phi)
+        lyapunov[k] = float(e @ P @ e + abs(p.b) * theta_tilde @ gamma_inv @ theta_tilde)
+        vdot[k] = -float(e @ Q @ e)
+        if k + 1 < n:
+            z[k + 1] = rk4_step(t[k], z[k])
+    return n_steps / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--lanes", type=int, default=10_000)
+    ap.add_argument("--batch-duration", type=float, default=10.0)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--baseline-steps", type=int, default=4000)
+    a = ap.parse_args()
+    cfg = load_config(ROOT / "configs" / "default.toml")
+    s = build_system(cfg)
+
+    run_single(s)  # compile / load the numba cache
+    ts = []
+    for _ in range(a.repeat):
+        t0 = time.perf_counter()
+        r = run_single(s)
+        ts.append(time.perf_counter() - t0)
+    single_steps = r.metrics.steps
+    single = [single_steps / t for t in ts]
+
+    base = [seed_baseline(s, a.baseline_steps) for _ in range(3)]
+
+    side = max(1, int(round(a.lanes ** 0.5)))
+    taus = np.linspace(0.0, 0.01, side)
+    gs = np.linspace(0.5, 2.0, max(1, a.lanes // side))
+    lanes = [Lane(0.001, float(t), float(g)) for t in taus for g in gs][: a.lanes]
+    run_batch(s, lanes[:8], duration=0.5)  # compile / load the cache, start the thread pool
+    bt, steps, div = [], 0, 0
+    for _ in range(max(1, a.repeat // 2 + 1)):
+        t0 = time.perf_counter()
+        res = run_batch(s, lanes, duration=a.batch_duration)
+        bt.append(time.perf_counter() - t0)
+        steps = int(res.steps.sum())
+        div = sum(m.diverged for m in res.metrics)
+    batch = [steps / t for t in bt]
+
+    out = {
+        "single_steps_per_s": max(single),
+        "single_steps_per_s_median": statistics.median(single),
+        "single_steps": single_steps,
+        "baseline_steps_per_s": max(base),
+        "baseline_steps_per_s_median": statistics.median(base),
+        "ratio_single_to_baseline": max(single) / max(base),
+        "batch_lanes": len(lanes),
+        "batch_config_steps": steps,
+        "batch_diverged_lanes": div,
+        "batch_config_steps_per_s": max(batch),
+        "batch_config_steps_per_s_median": statistics.median(batch),
+        "batch_wall_s": min(bt),
+        "threads": numba.get_num_threads(),
+        "threading_layer": numba.threading_layer(),
+        "loadavg_1min": os.getloadavg()[0],
+        "goals": {"single_steps_per_s": 5e5, "batch_config_steps_per_s": 5e7},
+    }
+    if a.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{'figure':<44}{'best':>14}{'median':>14}")
+    print(f"{'single run, h = 1 ms, 40 s (steps/s)':<44}{out['single_steps_per_s']:>14.4g}"
+          f"{out['single_steps_per_s_median']:>14.4g}")
+    print(f"{'seed-style NumPy RK4 baseline (steps/s)':<44}{out['baseline_steps_per_s']:>14.4g}"
+          f"{out['baseline_steps_per_s_median']:>14.4g}")
+    print(f"{'ratio single / baseline':<44}{out['ratio_single_to_baseline']:>14.1f}")
+    print(f"{f'batch, {len(lanes)} lanes x {a.batch_duration:g} s (config-steps/s)':<44}"
+          f"{out['batch_config_steps_per_s']:>14.4g}{out['batch_config_steps_per_s_median']:>14.4g}")
+    print(f"threads {out['threads']} ({out['threading_layer']}), load average {out['loadavg_1min']:.2f}, "
+          f"{steps} config-steps, {div} lanes diverged")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

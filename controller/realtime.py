@@ -1,0 +1,338 @@
+"""The real-time controller loop: a deadline-driven fixed-step cycle, allocation-free.
+
+Each cycle k: sleep to just before the absolute deadline t0 + k h, spin to
+it, read the newest measurement (non-blocking), run one kernel step, send
+the actuation and the telemetry, record the timing. Deadlines never drift
+(they are computed from t0, not accumulated); a cycle that starts more than
+``late_fraction * h`` late counts as an overrun, and cycles whose deadline
+has already passed are skipped, not bunched (the ros2_control policy).
+
+Loop hygiene: the garbage collector is frozen and disabled for the loop,
+every buffer is allocated by :meth:`RealtimeController.__init__`, counters
+are floats (CPython floats come from a free list; ints above 256 do not),
+and frame decoding, the kernel and frame encoding run in one numba function
+(:func:`rt_cycle`) writing into preallocated views. The only Python objects
+created per cycle are floats; what the transport allocates is the
+transport's (``bench/alloc.py`` measures both).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+from controller.command import Command, command_value
+from controller.kernel import DirectSTR, kernel_step
+
+__all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "FrameViews", "rt_stamp_header"]
+
+_VERSION = 1
+_KIND_MEAS = 1
+_KIND_ACT = 2
+_KIND_TELE = 3
+
+# rt_cycle status codes
+CYCLE_OK = 0
+CYCLE_NO_DATA = 1
+CYCLE_BAD_FRAME = 2
+CYCLE_STALE = 3
+CYCLE_DIVERGED = 4
+
+
+class FrameViews:
+    """One preallocated frame buffer with little-endian views of every field width."""
+
+    __slots__ = ("buf", "u8", "u16", "u32", "i64", "f64")
+
+    def __init__(self, size: int) -> None:
+        self.buf = bytearray(size)
+        self.u8 = np.frombuffer(self.buf, dtype="<u1")
+        self.u16 = np.frombuffer(self.buf, dtype="<u2")
+        self.u32 = np.frombuffer(self.buf, dtype="<u4")
+        self.i64 = np.frombuffer(self.buf, dtype="<i8")
+        self.f64 = np.frombuffer(self.buf, dtype="<f8")
+
+
+@njit(cache=True, nogil=True)
+def rt_stamp_header(u8, u16, u32, i64, kind, tag, seq, send_ns):
+    """Write a frame header in place (loop-safe)."""
+    u8[0] = kind
+    u8[1] = _VERSION
+    u16[1] = tag
+    u32[1] = seq
+    i64[1] = send_ns
+
+
+@njit(cache=True, nogil=True)
+def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag, thb, a_u8, t_u8, LOG, mem):
+    """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
+
+    ``mem`` holds [last measurement seq used, overruns, skipped, cycles done,
+    bad frames, stale cycles]. ``LOG[k]`` receives [meas seq, wake late (s),
+    measurement age (s), u, r, xm1, xm2, th1, th2, thr, x1, x2, step time of
+    the previous cycle (s)]. Returns a CYCLE_* status. Loop-safe (17 arguments: a
+    call with more than 20 would allocate its argument tuple).
+    """
+    m_u16 = m_u8.view(np.uint16)
+    m_u32 = m_u8.view(np.uint32)
+    m_i64 = m_u8.view(np.int64)
+    m_f64 = m_u8.view(np.float64)
+    a_u16 = a_u8.view(np.uint16)
+    a_u32 = a_u8.view(np.uint32)
+    a_i64 = a_u8.view(np.int64)
+    a_f64 = a_u8.view(np.float64)
+    t_u16 = t_u8.view(np.uint16)
+    t_u32 = t_u8.view(np.uint32)
+    t_i64 = t_u8.view(np.int64)
+    t_f64 = t_u8.view(np.float64)
+    k = int(kf)
+    if k > 0:
+        LOG[k - 1, 12] = prev_step_s
+    if m_len != 48 or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[1] != tag:
+        if m_len != 0:
+            mem[4] += 1.0
+            return CYCLE_BAD_FRAME
+        return CYCLE_NO_DATA
+    x1 = m_f64[3]
+    x2 = m_f64[4]
+    if not (math.isfinite(x1) and math.isfinite(x2)):
+        mem[4] += 1.0
+        return CYCLE_BAD_FRAME
+    seq = float(m_u32[1])
+    if seq <= mem[0] and mem[3] > 0.0:
+        # no newer measurement since the last cycle: use it again, count it
+        mem[5] += 1.0
+    mem[0] = seq
+    now_ns = wall_s * 1e9
+    t = kf * h
+    r = command_value(ck, cp, t)
+    LOG[k, 0] = seq
+    LOG[k, 1] = late_s
+    LOG[k, 2] = (now_ns - float(m_i64[1])) * 1e-9
+    LOG[k, 4] = r
+    LOG[k, 5] = st[0]
+    LOG[k, 6] = st[1]
+    LOG[k, 7] = st[2]
+    LOG[k, 8] = st[3]
+    LOG[k, 9] = st[4]
+    LOG[k, 10] = x1
+    LOG[k, 11] = x2
+    xm1 = st[0]
+    xm2 = st[1]
+    th1 = st[2]
+    th2 = st[3]
+    thr = st[4]
+    u = kernel_step(c, st, x1, x2, r)
+    LOG[k, 3] = u
+    mem[3] += 1.0
+    bad = not (abs(st[2]) <= thb and abs(st[3]) <= thb and abs(st[4]) <= thb and math.isfinite(u))
+    if bad:
+        u = 0.0  # safe state
+    send_ns = np.int64(now_ns)
+    rt_stamp_header(a_u8, a_u16, a_u32, a_i64, _KIND_ACT, tag, np.uint32(k), send_ns)
+    a_f64[2] = t
+    a_f64[3] = u
+    a_i64[4] = send_ns  # the controller read the measurement at its wake-up
+    a_i64[5] = np.int64(prev_step_s * 1e9)
+    rt_stamp_header(t_u8, t_u16, t_u32, t_i64, _KIND_TELE, tag, np.uint32(k), send_ns)
+    t_f64[2] = r
+    t_f64[3] = xm1
+    t_f64[4] = xm2
+    t_f64[5] = th1
+    t_f64[6] = th2
+    t_f64[7] = thr
+    if bad:
+        return CYCLE_DIVERGED
+    return CYCLE_OK
+
+
+#: Columns of :attr:`RealtimeResult.log`.
+LOG_COLUMNS = ("meas_seq", "wake_late_s", "meas_age_s", "u", "r", "xm1", "xm2", "th1", "th2", "thr", "x1", "x2",
+               "step_s")
+
+
+class RealtimeResult:
+    """Per-cycle record of a real-time run (rows of cycles that ran; NaN rows were skipped)."""
+
+    __slots__ = ("status", "message", "log", "cycles", "overruns", "skipped", "bad_frames", "reused",
+                 "gc_collections", "wall_s")
+
+    def __init__(self, status, message, log, mem, gc_collections, wall_s):
+        self.status = status
+        self.message = message
+        self.log = log
+        self.cycles = int(mem[3])
+        self.overruns = int(mem[1])
+        self.skipped = int(mem[2])
+        self.bad_frames = int(mem[4])
+        self.reused = int(mem[5])
+        self.gc_collections = gc_collections
+        self.wall_s = wall_s
+
+
+class RealtimeController:
+    """Deadline-driven controller loop.
+
+    configure (this constructor: every buffer) -> :meth:`run` -> the caller closes the transport.
+
+    Parameters
+    ----------
+    kernel : DirectSTR
+        Configured regulator.
+    command : Command
+        r(t), evaluated on the controller's own clock at t_k = k h.
+    transport : Transport
+        Opened; subscribed to MEAS (and END). Needs ``poll_latest_into``.
+    run_tag : int
+        Run tag for the frames.
+    n_cycles : int
+        Cycles to run (N + 1).
+    late_fraction : float
+        A wake-up later than ``late_fraction * h`` is an overrun.
+    timeout_periods : int
+        Periods without a new measurement before the plant is declared lost.
+    startup_timeout_s : float
+        Longest wait for the first measurement (s).
+    spin_s : float
+        Sleep until this long before the deadline, then spin (s).
+    theta_bound : float
+        Divergence bound on the gains.
+    """
+
+    def __init__(self, kernel: DirectSTR, command: Command, transport, run_tag: int, n_cycles: int,
+                 late_fraction: float = 0.1, timeout_periods: int = 3, startup_timeout_s: float = 30.0,
+                 spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.25) -> None:
+        from bus.transport import Channel
+
+        self.kernel = kernel
+        kernel.reset()
+        self.kind, self.params = command.compile()
+        self.tr = transport
+        self.tag = int(run_tag)
+        self.n = int(n_cycles)
+        self.h = kernel.h
+        self.late = float(late_fraction) * self.h
+        self.timeout_periods = int(timeout_periods)
+        self.startup_timeout_s = float(startup_timeout_s)
+        self.spin_s = float(spin_s)
+        self.thb = float(theta_bound)
+        self.phase = float(phase)
+        self.meas = FrameViews(48)
+        self.act = FrameViews(48)
+        self.tele = FrameViews(64)
+        self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
+        self.mem = np.zeros(6)
+        self.mem[0] = -1.0
+        self._ch_meas = Channel.MEAS
+        self._ch_act = Channel.ACT
+        self._ch_tele = Channel.TELE
+        self._stop = False
+
+    def request_stop(self) -> None:
+        """Stop at the next cycle (signal handlers call this)."""
+        self._stop = True
+
+    def _wait_first(self) -> bool:
+        end = time.monotonic() + self.startup_timeout_s
+        while time.monotonic() < end and not self._stop:
+            if self.tr.poll_latest_into(self._ch_meas, self.meas.buf) == 48:
+                return True
+            time.sleep(0.0005)
+        return False
+
+    def _safe_state(self, kf: float) -> None:
+        a = self.act
+        rt_stamp_header(a.u8, a.u16, a.u32, a.i64, _KIND_ACT, self.tag, np.uint32(int(kf)), int(time.time() * 1e9))
+        a.f64[2] = kf * self.h
+        a.f64[3] = 0.0
+        try:
+            self.tr.send(self._ch_act, a.buf)
+        except Exception:  # the bus may be gone: the safe state is best effort
+            pass
+
+    def run(self) -> RealtimeResult:
+        """Run the loop; returns when all cycles ran, the plant is lost, or a stop was requested."""
+        if not self._wait_first():
+            return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
+                                  f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
+        # loop-safe references: no attribute lookups that allocate inside the loop
+        c, st, ck, cp, h = self.kernel.coef, self.kernel.state, self.kind, self.params, self.h
+        m, a, te, LOG, mem = self.meas, self.act, self.tele, self.log, self.mem
+        m_u8, a_u8, t_u8, m_buf, a_buf, t_buf = m.u8, a.u8, te.u8, m.buf, a.buf, te.buf
+        poll, send = self.tr.poll_latest_into, self.tr.send
+        ch_m, ch_a, ch_t = self._ch_meas, self._ch_act, self._ch_tele
+        tag, thb, late_limit, spin = self.tag, self.thb, self.late, self.spin_s
+        n_f = float(self.n)
+        lost_after = float(self.timeout_periods)
+        mono, wall, perf, sleep = time.monotonic, time.time, time.perf_counter, time.sleep
+        status, message = "complete", ""
+        m_len = 48  # the first measurement is in the buffer already
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        gc_before = sum(s["collections"] for s in gc.get_stats())
+        t0 = mono() + self.phase * h
+        start_wall = wall()
+        kf = 0.0
+        silent = 0.0
+        prev_step = 0.0
+        try:
+            while kf < n_f:
+                if self._stop:
+                    status, message = "interrupted", "controller stopped by signal"
+                    break
+                deadline = t0 + kf * h
+                now = mono()
+                if deadline - now > spin:
+                    sleep(deadline - now - spin)
+                while mono() < deadline:
+                    pass
+                woke = mono()
+                late = woke - deadline
+                if late > late_limit:
+                    mem[1] += 1.0
+                    if late >= h:
+                        # missed whole periods: skip to the current one, do not bunch
+                        missed = late // h
+                        mem[2] += missed
+                        kf += missed
+                        if kf >= n_f:
+                            break
+                        deadline = t0 + kf * h
+                        late = woke - deadline
+                got = poll(ch_m, m_buf)
+                if got:
+                    m_len = got
+                    silent = 0.0
+                else:
+                    silent += 1.0
+                    if silent > lost_after:
+                        status = "peer_lost"
+                        message = (f"controller: lost the plant simulator: no measurement for "
+                                   f"{self.timeout_periods} periods ({self.timeout_periods * h * 1e3:g} ms); "
+                                   "output set to u = 0")
+                        self._safe_state(kf)
+                        break
+                ts = perf()
+                code = rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall(), late, prev_step, tag, thb, a_u8, t_u8,
+                                LOG, mem)
+                prev_step = perf() - ts
+                if code == CYCLE_OK or code == CYCLE_DIVERGED:
+                    send(ch_a, a_buf)
+                    send(ch_t, t_buf)
+                    if code == CYCLE_DIVERGED:
+                        status = "diverged"
+                        message = "controller: gains passed limits.theta_bound or became non-finite; output set to u = 0"
+                        break
+                kf += 1.0
+        finally:
+            gc_after = sum(s["collections"] for s in gc.get_stats())
+            gc.enable()
+            gc.unfreeze()
+        if kf >= 1.0 and kf <= n_f:
+            LOG[int(kf) - 1, 12] = prev_step
+        return RealtimeResult(status, message, LOG, mem, gc_after - gc_before, wall() - start_wall)

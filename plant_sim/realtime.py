@@ -1,0 +1,204 @@
+"""The plant simulator in real-time mode: the wall clock sets the timing.
+
+The plant publishes measurement k at wall time t0 + k h, holding the exact
+state x(k h); it applies each actuation at the moment it arrives plus the
+injected latency ``tau`` from the config, and integrates exactly (matrix
+exponentials of the ZOH helper) between these events. So the latency the
+loop experiences is the real one of the bus and the operating system, plus
+what the config adds on purpose.
+
+Loss of the controller (no actuation for ``timeout_periods`` periods after
+the first one) puts the input in the safe state (hold or zero), publishes
+END with a nonzero status and returns ``peer_lost``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, decode, pack_end_into, pack_measurement_into
+from bus.errors import CodecError
+from bus.transport import Channel
+from controller.zoh import zoh
+from plant_sim.plant import Plant
+
+__all__ = ["RealtimePlant", "RealtimePlantResult"]
+
+
+class RealtimePlantResult:
+    """The plant's record of a real-time run.
+
+    Attributes
+    ----------
+    x : (N+1, 2) ndarray
+        Exact state at t_k = k h.
+    meas_send_ns : (N+1,) int64 ndarray
+        When measurement k was sent (ns since the epoch).
+    events : (M, 4) ndarray
+        Applied actuations: [apply time (s, plant clock), u, measurement time it answers (s),
+        sensor-to-actuator latency (s) = arrival - measurement time].
+    """
+
+    __slots__ = ("status", "message", "steps", "x", "meas_send_ns", "events", "counters", "wall_s", "safe_input")
+
+    def __init__(self, status, message, steps, x, meas_send_ns, events, counters, wall_s, safe_input):
+        self.status = status
+        self.message = message
+        self.steps = steps
+        self.x = x
+        self.meas_send_ns = meas_send_ns
+        self.events = events
+        self.counters = counters
+        self.wall_s = wall_s
+        self.safe_input = safe_input
+
+
+
+class RealtimePlant:
+    """Wall-clock plant simulator.
+
+    Parameters
+    ----------
+    plant : Plant
+        Coefficients.
+    h : float
+        Measurement period (s).
+    tau : float
+        Injected extra latency added to every actuation (s).
+    x0 : sequence of 2 floats
+        Initial state.
+    transport : Transport
+        Opened; subscribed to ACT.
+    run_tag : int
+        Run tag.
+    n_samples : int
+        N: measurements k = 0..N are published.
+    timeout_periods : int
+        Periods without an actuation (after the first) before the controller is lost.
+    startup_timeout_s : float
+        Longest wait for the first actuation (s).
+    loss_action : {"hold", "zero"}
+        Safe input after a loss.
+    """
+
+    def __init__(self, plant: Plant, h: float, tau: float, x0, transport, run_tag: int, n_samples: int,
+                 timeout_periods: int = 3, startup_timeout_s: float = 30.0, loss_action: str = "hold") -> None:
+        self.A = plant.A
+        self.B = plant.B
+        self.h = float(h)
+        self.tau = float(tau)
+        self.x0 = np.asarray(x0, dtype=float).copy()
+        self.tr = transport
+        self.tag = int(run_tag)
+        self.N = int(n_samples)
+        self.timeout_periods = int(timeout_periods)
+        self.startup_timeout_s = float(startup_timeout_s)
+        self.loss_action = loss_action
+        self.x = np.full((self.N + 1, 2), np.nan)
+        self.meas_send_ns = np.zeros(self.N + 1, dtype=np.int64)
+        self._buf = bytearray(MEASUREMENT_STRUCT.size)
+        self._end = bytearray(END_STRUCT.size)
+        self._stop = False
+        self.Phi_h, self.G_h = zoh(self.A, self.B, self.h)
+
+    def request_stop(self) -> None:
+        self._stop = True
+
+    def _advance(self, x: np.ndarray, dt: float, u: float) -> np.ndarray:
+        if dt <= 0.0:
+            return x
+        if dt == self.h:
+            return self.Phi_h @ x + self.G_h * u
+        Phi, G = zoh(self.A, self.B, dt)
+        return Phi @ x + G * u
+
+    def _send_end(self, seq: int, status: int) -> None:
+        pack_end_into(self._end, 0, self.tag, seq & 0xFFFFFFFF, time.time_ns(), status)
+        for _ in range(3):
+            try:
+                self.tr.send(Channel.END, self._end)
+            except Exception:
+                return
+
+    def run(self) -> RealtimePlantResult:
+        h, N = self.h, self.N
+        x = self.x0.copy()
+        u_cur = 0.0
+        t_last = 0.0  # plant time of x
+        pending: deque = deque()
+        events = []
+        counters: dict = {}
+        status, message = "complete", ""
+        first_act = None
+        last_act = None
+        loss_after = self.timeout_periods * h
+        t0 = time.monotonic() + 0.05
+        k = 0
+        safe = 0.0
+        end_at = None
+        while True:
+            if self._stop:
+                status, message = "interrupted", "plant stopped by signal"
+                break
+            now = time.monotonic() - t0
+            t_meas = k * h if k <= N else float("inf")
+            t_apply = pending[0][0] if pending else float("inf")
+            t_next = min(t_meas, t_apply, end_at if end_at is not None else float("inf"))
+            if first_act is None and now > self.startup_timeout_s:
+                status, message = "peer_lost", f"plant: no actuation from the controller within {self.startup_timeout_s:g} s"
+                break
+            if last_act is not None and end_at is None and now - last_act > loss_after:
+                safe = u_cur if self.loss_action == "hold" else 0.0
+                status = "peer_lost"
+                message = (f"plant: lost the controller: no actuation for {self.timeout_periods} periods "
+                           f"({loss_after * 1e3:g} ms) at t = {now:.3f} s; input "
+                           f"{'held at %.6g' % safe if self.loss_action == 'hold' else 'set to 0'}")
+                break
+            wait = t_next - now
+            if wait > 0.0:
+                rx = self.tr.recv(min(wait, 0.5 * h))
+                if rx is not None:
+                    arrival = time.monotonic() - t0
+                    try:
+                        msg = decode(rx.data, self.tag)
+                    except CodecError as exc:
+                        counters[exc.kind_name] = counters.get(exc.kind_name, 0) + 1
+                        continue
+                    if not isinstance(msg, Actuation):
+                        counters["wrong_channel"] = counters.get("wrong_channel", 0) + 1
+                        continue
+                    if first_act is None:
+                        first_act = arrival
+                    last_act = arrival
+                    pending.append((max(arrival + self.tau, t_last), msg.u, msg.t, arrival - msg.t))
+                continue
+            if t_apply <= t_meas and t_apply <= now:
+                ta, u, tm, lat = pending.popleft()
+                x = self._advance(x, ta - t_last, u_cur)
+                t_last = ta
+                u_cur = u
+                events.append((ta, u, tm, lat))
+                continue
+            if end_at is not None and now >= end_at:
+                break
+            if k <= N and t_meas <= now:
+                x = self._advance(x, t_meas - t_last, u_cur)
+                t_last = t_meas
+                self.x[k] = x
+                send_ns = time.time_ns()
+                self.meas_send_ns[k] = send_ns
+                pack_measurement_into(self._buf, 0, self.tag, k, send_ns, t_meas, float(x[0]), float(x[1]), u_cur)
+                self.tr.send(Channel.MEAS, self._buf)
+                k += 1
+                if k > N:
+                    end_at = t_meas + 2.0 * h  # let the last actuations arrive
+        wall = time.monotonic() - t0
+        if status == "complete":
+            self._send_end(N + 1, 0)
+        else:
+            self._send_end(k, 1 if status == "peer_lost" else 2)
+        ev = np.array(events, dtype=float).reshape(-1, 4)
+        return RealtimePlantResult(status, message, k, self.x, self.meas_send_ns, ev, counters, wall, safe)

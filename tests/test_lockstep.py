@@ -1,0 +1,75 @@
+"""Controller and plant as separate processes over every transport, in lockstep.
+
+The same config gives bit-identical trajectories in process, over Zenoh and
+over CAN (udp_multicast), equal to the in-process sampled runner without any
+bus. Every run also leaves an MCAP log (checked in tests/test_mcap.py).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from dstr.config import with_overrides
+from dstr.launcher import run
+from dstr.sampled import run_single
+from dstr.system import build_system
+
+from tests.conftest import CASES, TRANSPORTS
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_bit_identical_to_the_sampled_runner(lockstep_runs, case, transport):
+    cfg, o = lockstep_runs[case, transport]
+    assert o.status == "complete", (o.status, o.exits, o.messages)
+    assert all(c in (0, None) for c in o.exits.values()), o.exits
+    ref = run_single(build_system(cfg))
+    n = ref.metrics.steps
+    assert o.steps == n == int(round(cfg.simulation.duration / cfg.simulation.h)) + 1
+    # exact float equality at every sample: x_k, u_k, xm_k, gains
+    assert np.array_equal(o.x, ref.x), f"x differs at {np.argwhere(o.x != ref.x)[:3]}"
+    assert np.array_equal(o.u, ref.u), f"u differs at {np.argwhere(o.u != ref.u)[:3]}"
+    assert np.array_equal(o.theta, ref.theta), f"theta differs at {np.argwhere(o.theta != ref.theta)[:3]}"
+    assert np.array_equal(o.xm, ref.xm), "xm differs"
+    assert np.array_equal(o.r, ref.col("r")), "r differs"
+    assert o.metrics.tail_rms_e1 == ref.metrics.tail_rms_e1
+    assert o.metrics.max_dV == ref.metrics.max_dV
+    assert o.metrics.theta_final == ref.metrics.theta_final
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_transports_agree_with_each_other(lockstep_runs, case):
+    _, a = lockstep_runs[case, "inproc"]
+    for tr in ("zenoh", "can"):
+        _, b = lockstep_runs[case, tr]
+        for name in ("x", "u", "xm", "theta", "r"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (tr, name)
+
+
+def test_plant_and_controller_saw_the_same_actuations(lockstep_runs):
+    for (case, tr), (cfg, o) in lockstep_runs.items():
+        assert np.array_equal(o.plant["u"], o.controller["u"]), (case, tr)
+        assert np.array_equal(o.plant["x"], o.controller["x"]), (case, tr)
+
+
+@pytest.mark.parametrize("transport", ("zenoh", "can", "inproc"))
+def test_concurrent_runs_do_not_hear_each_other(seed_cfg, transport):
+    """Two runs at once on one host, different h: each equals its own in-process result."""
+    cfgs = [with_overrides(seed_cfg, transport=transport, duration=3.0, h=h) for h in (0.002, 0.003)]
+    outs: dict = {}
+    ths = [threading.Thread(target=lambda i=i: outs.__setitem__(i, run(cfgs[i], record=False))) for i in range(2)]
+    for t in ths:
+        t.start()
+    for t in ths:
+        t.join(timeout=120)
+    for i, cfg in enumerate(cfgs):
+        o = outs[i]
+        assert o.status == "complete", (o.status, o.messages)
+        ref = run_single(build_system(cfg))
+        assert np.array_equal(o.x, ref.x) and np.array_equal(o.u, ref.u), f"run {i} was disturbed"
+        # nothing from the other run was accepted; foreign frames, if any, were counted
+        for side in o.counters.values():
+            assert set(side) <= {"foreign_run", "duplicate", "stale"}, side

@@ -1,0 +1,172 @@
+"""Every message timestamped into MCAP; `dstr report` and `dstr replay` on real logs."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from dstr.config import with_overrides
+from dstr.launcher import run
+from dstr.mcaplog import TOPICS, read_log
+from tests.conftest import ROOT
+
+BUS = ("zenoh", "can")
+
+
+def dstr(*args, timeout=180):
+    return subprocess.run([sys.executable, "-m", "dstr", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("transport", BUS)
+def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transport):
+    cfg, o = lockstep_runs["seed", transport]
+    n = o.steps
+    seqs: dict = {t: set() for t in TOPICS.values()}
+    with open(o.log, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        assert summary is not None, "file was not finalised"
+        schemas = {s.id: s for s in summary.schemas.values()}
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json"
+            assert schemas[ch.schema_id].encoding == "jsonschema"
+        for schema, channel, message in r.iter_messages():
+            body = json.loads(message.data)
+            if channel.topic in (TOPICS["meas"], TOPICS["act"], TOPICS["tele"]):
+                assert message.sequence == body["seq"]
+                assert message.publish_time == body["send_ns"]
+                assert message.log_time >= message.publish_time - 5_000_000  # one clock (5 ms slack)
+                assert abs(body["t"] - body["seq"] * cfg.simulation.h) < 1e-9
+            seqs[channel.topic].add(body["seq"])
+        md = {m.name: m.metadata for m in r.iter_metadata()}
+    for topic in (TOPICS["meas"], TOPICS["act"], TOPICS["tele"]):
+        assert seqs[topic] == set(range(n)), f"{topic}: {n - len(seqs[topic])} missing"
+    assert {"dstr.config", "dstr.run", "dstr.versions"} <= set(md)
+    assert json.loads(md["dstr.config"]["config"])["transport"]["kind"] == transport
+
+
+@pytest.mark.parametrize("transport", BUS)
+def test_report_matches_the_run_summary(lockstep_runs, transport, tmp_path):
+    cfg, o = lockstep_runs["seed", transport]
+    p = dstr("report", o.log, "--json", "--csv", str(tmp_path / "r.csv"), "--plots", str(tmp_path / "plots"))
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["theta_final"] == o.metrics.theta_final
+    assert s["tail_rms_e1"] == o.metrics.tail_rms_e1
+    assert s["max_dV"] == o.metrics.max_dV
+    assert s["samples"] == o.steps and s["missing"] == {"meas": 0, "act": 0, "tele": 0}
+    lat = s["latency"]
+    for hop in ("plant_to_controller", "controller_step", "sensor_to_actuator_send"):
+        assert lat[hop]["n"] == o.steps and 0 < lat[hop]["p50_s"] <= lat[hop]["p99_s"] <= lat[hop]["max_s"], hop
+    lines = (tmp_path / "r.csv").read_text().splitlines()
+    assert lines[0] == "t,r,x1,x2,xm1,xm2,e1,e2,theta1_hat,theta2_hat,theta_r_hat,u,V,Vdot_theory"
+    assert len(lines) == o.steps + 1
+    last = np.array(lines[-1].split(","), dtype=float)
+    assert list(last[8:11]) == o.metrics.theta_final
+    for name in ("states", "tracking_error", "gains", "lyapunov", "latency"):
+        assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 1000, name
+
+
+@pytest.mark.parametrize("case", ("seed", "h5ms_tau2.5ms"))
+@pytest.mark.parametrize("transport", BUS)
+def test_replay_is_bit_exact(lockstep_runs, transport, case):
+    _, o = lockstep_runs[case, transport]
+    p = dstr("replay", o.log, "--json")
+    assert p.returncode == 0, p.stdout + p.stderr
+    res = json.loads(p.stdout)
+    assert res["ok"] and res["samples"] == o.steps
+
+
+def test_replay_detects_one_altered_actuation_byte(lockstep_runs, tmp_path):
+    _, o = lockstep_runs["h5ms_tau2.5ms", "can"]
+    data = bytearray(Path(o.log).read_bytes())
+    # the 1000th actuation body: change the last digit of its "u" value
+    needle = b'"seq": 1000, "t": '
+    starts = [i for i in range(len(data)) if data.startswith(b'{"seq": 1000, "t": ', i)]
+    target = None
+    for i in starts:
+        j = data.find(b'"u": ', i, i + 200)
+        if j > 0 and data.find(b'"meas_recv_ns"', i, i + 300) > 0:
+            target = j + 5
+            break
+    assert target is not None, "actuation 1000 not found"
+    end = target
+    while chr(data[end]) in "0123456789.-e+":
+        end += 1
+    d = end - 1
+    while not chr(data[d]).isdigit() or data[d] == ord("0") and d > target:
+        d -= 1
+    data[d] = ord("1") if data[d] != ord("1") else ord("2")
+    bad = tmp_path / "altered.mcap"
+    bad.write_bytes(bytes(data))
+    p = dstr("replay", str(bad), "--json")
+    assert p.returncode == 1, p.stdout + p.stderr
+    res = json.loads(p.stdout)
+    assert res["mismatch"]["seq"] == 1000 and res["mismatch"]["field"] == "u", res
+    p = dstr("replay", str(bad))
+    assert "MISMATCH at sample 1000, field u" in p.stdout, p.stdout
+
+
+def _run_with_recorder_signal(cfg, log, sig, after_s):
+    """Run; send ``sig`` to the recorder ``after_s`` seconds after the plant started."""
+    box = {}
+
+    def hook(role, proc):
+        if role == "record":
+            box["rec"] = proc
+        if role == "plant":
+            def fire():
+                time.sleep(after_s)
+                box["kill_ns"] = time.time_ns()
+                box["rec"].send_signal(sig)
+            box["t"] = threading.Thread(target=fire, daemon=True)
+            box["t"].start()
+
+    o = run(cfg, record=True, log=str(log), on_spawn=hook)
+    return o, box
+
+
+@pytest.mark.parametrize("sig", (signal.SIGINT, signal.SIGTERM))
+def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
+    cfg = with_overrides(seed_cfg, transport="can", duration=20.0)
+    log = tmp_path / "int.mcap"
+    o, box = _run_with_recorder_signal(cfg, log, sig, 2.5)
+    assert o.exits["record"] == 0, o.exits
+    with open(log, "rb") as f:
+        assert make_reader(f).get_summary() is not None, "not finalised"
+    L = read_log(log)
+    assert L.complete and not L.error
+    n = len({m["seq"] for m in L.messages["meas"]})
+    assert 0 < n < o.steps, n  # stopped mid-run, the loop itself went on
+    p = dstr("report", str(log), "--json")
+    assert p.returncode == 0, p.stderr
+
+
+def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
+    cfg = with_overrides(seed_cfg, transport="can", duration=20.0)
+    log = tmp_path / "kill.mcap"
+    o, box = _run_with_recorder_signal(cfg, log, signal.SIGKILL, 2.5)
+    assert o.exits["record"] == -signal.SIGKILL, o.exits
+    L = read_log(log)
+    assert not L.complete  # no footer: read by the recovering stream reader
+    got = {m["seq"] for m in L.messages["meas"]}
+    sent_before_kill = int(np.sum(o.plant["meas_send_ns"][: o.steps] < box["kill_ns"]))
+    assert got == set(range(len(got))), "recovered messages must be a gap-free prefix"
+    lost = sent_before_kill - len(got)
+    print(f"SIGKILL: {sent_before_kill} measurements sent before the kill, {len(got)} recovered, lost {lost}")
+    # flushes every 50 ms: at a few thousand steps/s that is a few hundred samples at most
+    assert 0 <= lost < 1500, lost
+    p = dstr("report", str(log), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["complete_file"] is False and s["samples"] == len(got)
