@@ -24,6 +24,8 @@ import sys
 # would shadow the standard library's logging (numba imports it).
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+# One OpenBLAS thread, as `dstr sweep` sets it (see dstr/cmd_sweep.py): tiny matrices only.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import json

@@ -22,12 +22,13 @@ _registry_lock = threading.Lock()
 class _Hub:
     """Subscriber lists of one (hub_name, run_id)."""
 
-    __slots__ = ("members", "by_channel")
+    __slots__ = ("members", "by_channel", "by_index")
 
     def __init__(self) -> None:
         self.members = 0
-        # Lists are replaced, never mutated, so senders can iterate a snapshot.
-        self.by_channel: dict[Channel, tuple[queue.SimpleQueue, ...]] = {c: () for c in Channel}
+        # Tuples are replaced, never mutated, so senders can iterate a snapshot.
+        self.by_channel: dict[Channel, tuple] = {c: () for c in Channel}
+        self.by_index: tuple = ((), (), (), ())
 
 
 _hubs: dict[tuple[str, str], _Hub] = {}
@@ -43,6 +44,28 @@ def hub_count() -> int:
     """
     with _registry_lock:
         return len(_hubs)
+
+
+def _index(channel: Channel) -> int:
+    # identity tests, not a dict: hashing an Enum member allocates an int
+    if channel is Channel.MEAS:
+        return 0
+    if channel is Channel.ACT:
+        return 1
+    if channel is Channel.TELE:
+        return 2
+    return 3
+
+
+class _Slot:
+    """Newest frame of one channel for an endpoint that polls (preallocated, the frame's size)."""
+
+    __slots__ = ("buf", "n", "fresh")
+
+    def __init__(self, size: int) -> None:
+        self.buf = bytearray(size)
+        self.n = 0
+        self.fresh = False
 
 
 class InprocTransport(Transport):
@@ -65,6 +88,10 @@ class InprocTransport(Transport):
         self._key = (settings.hub_name, run_id)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._hub: _Hub | None = None
+        # Once an endpoint polls a channel, that channel is delivered to its slot (newest
+        # wins, no allocation) instead of its queue: the real-time loop's mailbox.
+        self._slots = (_Slot(48), _Slot(48), _Slot(64), _Slot(24))  # MEAS, ACT, TELE, END
+        self._polled = [False, False, False, False]
 
     def _open(self) -> None:
         with _registry_lock:
@@ -73,7 +100,8 @@ class InprocTransport(Transport):
                 hub = _hubs[self._key] = _Hub()
             hub.members += 1
             for ch in self.subscribe:
-                hub.by_channel[ch] = hub.by_channel[ch] + (self._queue,)
+                hub.by_channel[ch] = hub.by_channel[ch] + (self,)
+            hub.by_index = tuple(hub.by_channel[c] for c in Channel)
             self._hub = hub
 
     def _close(self) -> None:
@@ -83,7 +111,8 @@ class InprocTransport(Transport):
                 return
             for ch in self.subscribe:
                 # Identity removal: queues have no value equality.
-                hub.by_channel[ch] = tuple(q for q in hub.by_channel[ch] if q is not self._queue)
+                hub.by_channel[ch] = tuple(e for e in hub.by_channel[ch] if e is not self)
+            hub.by_index = tuple(hub.by_channel[c] for c in Channel)
             hub.members -= 1
             if hub.members == 0:
                 _hubs.pop(self._key, None)
@@ -92,9 +121,39 @@ class InprocTransport(Transport):
         hub = self._hub
         if hub is None:
             return
-        frame = bytes(data)
-        for q in hub.by_channel[channel]:
-            q.put((channel, frame))
+        i = _index(channel)
+        frame = None
+        for ep in hub.by_index[i]:
+            if ep._polled[i]:
+                slot = ep._slots[i]
+                n = len(data)
+                if n == len(slot.buf):
+                    slot.buf[:] = data
+                slot.n = n  # a wrong length is reported by the poll, not copied
+                slot.fresh = True
+            else:
+                if frame is None:
+                    frame = bytes(data)
+                ep._queue.put((channel, frame))
+
+    def poll_latest_into(self, channel: Channel, buf: bytearray) -> int:
+        """Allocation-free newest-frame poll (see :meth:`Transport.poll_latest_into`).
+
+        The first poll of a channel switches its delivery to this endpoint's
+        slot; frames queued before that are drained once, the usual way.
+        """
+        i = _index(channel)
+        if not self._polled[i]:
+            self._polled[i] = True
+            return Transport.poll_latest_into(self, channel, buf)
+        slot = self._slots[i]
+        if not slot.fresh:
+            return 0
+        slot.fresh = False
+        n = slot.n
+        if n == len(buf) and n == len(slot.buf):
+            buf[:] = slot.buf
+        return n
 
     def _recv(self, timeout: float) -> Received | None:
         try:

@@ -21,6 +21,7 @@ Semantics shared by all backends:
 from __future__ import annotations
 
 import abc
+import collections
 import enum
 import importlib
 import math
@@ -108,6 +109,8 @@ class Transport(abc.ABC):
         self.subscribe = subscribe
         self._state = "new"  # new -> open -> closed
         self._lock = threading.Lock()
+        # frames of other channels taken by poll_latest_into, for recv
+        self._aside: collections.deque = collections.deque()
 
     @property
     def is_open(self) -> bool:
@@ -193,7 +196,44 @@ class Transport(abc.ABC):
         timeout = check_timeout(timeout)
         if self._state != "open":
             raise TransportClosed(f"recv on a {self._state} {type(self).__name__}")
+        if self._aside:
+            return self._aside.popleft()
         return self._recv(timeout)
+
+    def poll_latest_into(self, channel: Channel, buf: bytearray) -> int:
+        """Non-blocking: take every pending frame and keep the newest of ``channel``.
+
+        The newest frame of ``channel`` is copied into ``buf`` when its length
+        equals ``len(buf)`` (a preallocated frame buffer, which may have numpy
+        views on it); frames of other subscribed channels stay available to
+        :meth:`recv` and to later polls.
+
+        Parameters
+        ----------
+        channel : Channel
+            Channel wanted.
+        buf : bytearray
+            Destination, sized for that channel's frame.
+
+        Returns
+        -------
+        int
+            Length of the newest frame taken (0: none pending). A length other
+            than ``len(buf)`` means a malformed frame that was not copied.
+        """
+        if self._state != "open":
+            raise TransportClosed(f"poll on a {self._state} {type(self).__name__}")
+        got = 0
+        while True:
+            rx = self._recv(0.0)
+            if rx is None:
+                return got
+            if rx.channel is channel:
+                got = len(rx.data)
+                if got == len(buf):
+                    buf[:] = rx.data
+            else:
+                self._aside.append(rx)
 
     def __enter__(self) -> "Transport":
         return self.open()

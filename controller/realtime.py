@@ -67,16 +67,63 @@ def rt_stamp_header(u8, u16, u32, i64, kind, tag, seq, send_ns):
     i64[1] = send_ns
 
 
+# Workspace layout (float64): coefficients, loop memory, scalars, command parameters.
+_WS_COEF = 0
+_WS_MEM = 20  # [last meas seq, overruns, skipped, cycles done, bad frames, reused]
+_WS_H = 26
+_WS_TAG = 27
+_WS_THB = 28
+_WS_CK = 29
+_WS_CP = 30
+# Frame area (uint8): measurement [0:48], actuation [48:96], telemetry [96:160].
+_F_MEAS = 0
+_F_ACT = 48
+_F_TELE = 96
+_F_SIZE = 160
+
+
 @njit(cache=True, nogil=True)
-def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag, thb, a_u8, t_u8, LOG, mem):
+def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s):
     """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
 
-    ``mem`` holds [last measurement seq used, overruns, skipped, cycles done,
-    bad frames, stale cycles]. ``LOG[k]`` receives [meas seq, wake late (s),
-    measurement age (s), u, r, xm1, xm2, th1, th2, thr, x1, x2, step time of
-    the previous cycle (s)]. Returns a CYCLE_* status. Loop-safe (17 arguments: a
-    call with more than 20 would allocate its argument tuple).
+    Parameters
+    ----------
+    ws : float64 ndarray
+        Workspace: coefficients, loop memory [last measurement seq used,
+        overruns, skipped, cycles done, bad frames, reused measurements],
+        h (s), run tag, theta bound, command kind and parameters.
+    st : (5,) ndarray
+        Kernel state, advanced in place.
+    frames : (160,) uint8 ndarray
+        Measurement in, actuation and telemetry out.
+    m_len : int
+        Length of the newest measurement frame (0: none yet).
+    LOG : (n, 13) ndarray
+        Row k receives [meas seq, wake late (s), measurement age (s), u, r,
+        xm1, xm2, th1, th2, thr, x1, x2]; column 12 of row k-1 the step time
+        of the previous cycle (s).
+    kf : float
+        Cycle index k.
+    wall_s, late_s, prev_step_s : float
+        Wall-clock time now (s since the epoch), wake-up lateness (s),
+        compute time of the previous cycle (s).
+
+    Returns
+    -------
+    int
+        A CYCLE_* status. Loop-safe; nine arguments, so the call builds its
+        argument tuple from CPython's free list.
     """
+    mem = ws[_WS_MEM:_WS_MEM + 6]
+    c = ws[_WS_COEF:_WS_COEF + 20]
+    h = ws[_WS_H]
+    tag = int(ws[_WS_TAG])
+    thb = ws[_WS_THB]
+    ck = int(ws[_WS_CK])
+    cp = ws[_WS_CP:]
+    m_u8 = frames[_F_MEAS:_F_MEAS + 48]
+    a_u8 = frames[_F_ACT:_F_ACT + 48]
+    t_u8 = frames[_F_TELE:_F_TELE + 64]
     m_u16 = m_u8.view(np.uint16)
     m_u32 = m_u8.view(np.uint32)
     m_i64 = m_u8.view(np.int64)
@@ -99,13 +146,12 @@ def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag
         return CYCLE_NO_DATA
     x1 = m_f64[3]
     x2 = m_f64[4]
-    if not (math.isfinite(x1) and math.isfinite(x2)):
+    if not (math.isfinite(x1) and math.isfinite(x2) and math.isfinite(m_f64[2])):
         mem[4] += 1.0
         return CYCLE_BAD_FRAME
     seq = float(m_u32[1])
     if seq <= mem[0] and mem[3] > 0.0:
-        # no newer measurement since the last cycle: use it again, count it
-        mem[5] += 1.0
+        mem[5] += 1.0  # no newer measurement since the last cycle: used again, counted
     mem[0] = seq
     now_ns = wall_s * 1e9
     t = kf * h
@@ -114,18 +160,19 @@ def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag
     LOG[k, 1] = late_s
     LOG[k, 2] = (now_ns - float(m_i64[1])) * 1e-9
     LOG[k, 4] = r
-    LOG[k, 5] = st[0]
-    LOG[k, 6] = st[1]
-    LOG[k, 7] = st[2]
-    LOG[k, 8] = st[3]
-    LOG[k, 9] = st[4]
-    LOG[k, 10] = x1
-    LOG[k, 11] = x2
     xm1 = st[0]
     xm2 = st[1]
     th1 = st[2]
     th2 = st[3]
     thr = st[4]
+    LOG[k, 5] = xm1
+    LOG[k, 6] = xm2
+    LOG[k, 7] = th1
+    LOG[k, 8] = th2
+    LOG[k, 9] = thr
+    LOG[k, 10] = x1
+    LOG[k, 11] = x2
+    LOG[k, 13] = wall_s
     u = kernel_step(c, st, x1, x2, r)
     LOG[k, 3] = u
     mem[3] += 1.0
@@ -133,12 +180,13 @@ def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag
     if bad:
         u = 0.0  # safe state
     send_ns = np.int64(now_ns)
-    rt_stamp_header(a_u8, a_u16, a_u32, a_i64, _KIND_ACT, tag, np.uint32(k), send_ns)
-    a_f64[2] = t
+    seq_out = np.uint32(k)
+    rt_stamp_header(a_u8, a_u16, a_u32, a_i64, _KIND_ACT, tag, seq_out, send_ns)
+    a_f64[2] = m_f64[2]  # plant time of the measurement answered: the plant measures latency from it
     a_f64[3] = u
-    a_i64[4] = send_ns  # the controller read the measurement at its wake-up
+    a_i64[4] = send_ns  # the controller took the measurement at its wake-up
     a_i64[5] = np.int64(prev_step_s * 1e9)
-    rt_stamp_header(t_u8, t_u16, t_u32, t_i64, _KIND_TELE, tag, np.uint32(k), send_ns)
+    rt_stamp_header(t_u8, t_u16, t_u32, t_i64, _KIND_TELE, tag, seq_out, send_ns)
     t_f64[2] = r
     t_f64[3] = xm1
     t_f64[4] = xm2
@@ -152,7 +200,7 @@ def rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall_s, late_s, prev_step_s, tag
 
 #: Columns of :attr:`RealtimeResult.log`.
 LOG_COLUMNS = ("meas_seq", "wake_late_s", "meas_age_s", "u", "r", "xm1", "xm2", "th1", "th2", "thr", "x1", "x2",
-               "step_s")
+               "step_s", "wall_s")
 
 
 class RealtimeResult:
@@ -221,15 +269,28 @@ class RealtimeController:
         self.spin_s = float(spin_s)
         self.thb = float(theta_bound)
         self.phase = float(phase)
-        self.meas = FrameViews(48)
-        self.act = FrameViews(48)
-        self.tele = FrameViews(64)
-        self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
-        self.mem = np.zeros(6)
+        # every buffer of the loop, allocated once
+        self.frames_buf = bytearray(_F_SIZE)
+        self.frames = np.frombuffer(self.frames_buf, dtype=np.uint8)
+        fv = memoryview(self.frames_buf)
+        self.meas_view = fv[_F_MEAS:_F_MEAS + 48]
+        self.act_view = fv[_F_ACT:_F_ACT + 48]
+        self.tele_view = fv[_F_TELE:_F_TELE + 64]
+        self.ws = np.zeros(_WS_CP + self.params.size)
+        self.ws[_WS_COEF:_WS_COEF + 20] = kernel.coef
+        self.ws[_WS_H] = self.h
+        self.ws[_WS_TAG] = float(self.tag)
+        self.ws[_WS_THB] = self.thb
+        self.ws[_WS_CK] = float(self.kind)
+        self.ws[_WS_CP:] = self.params
+        self.mem = self.ws[_WS_MEM:_WS_MEM + 6]
         self.mem[0] = -1.0
+        self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
+        self.end_buf = bytearray(24)
         self._ch_meas = Channel.MEAS
         self._ch_act = Channel.ACT
         self._ch_tele = Channel.TELE
+        self._ch_end = Channel.END
         self._stop = False
 
     def request_stop(self) -> None:
@@ -239,33 +300,42 @@ class RealtimeController:
     def _wait_first(self) -> bool:
         end = time.monotonic() + self.startup_timeout_s
         while time.monotonic() < end and not self._stop:
-            if self.tr.poll_latest_into(self._ch_meas, self.meas.buf) == 48:
+            if self.tr.poll_latest_into(self._ch_meas, self.meas_view) == 48:
                 return True
             time.sleep(0.0005)
         return False
 
+    def _warm_up(self) -> None:
+        # compile / load every numba function the loop calls, on copies, before the clock starts
+        fr = np.zeros(_F_SIZE, dtype=np.uint8)
+        m = fr[_F_MEAS:_F_MEAS + 48]
+        rt_stamp_header(m, m.view(np.uint16), m.view(np.uint32), m.view(np.int64), _KIND_MEAS, self.tag,
+                        np.uint32(0), 0)
+        rt_cycle(self.ws.copy(), self.kernel.state.copy(), fr, 48, np.zeros((1, len(LOG_COLUMNS))), 0.0,
+                 time.time(), 0.0, 0.0)
+
     def _safe_state(self, kf: float) -> None:
-        a = self.act
-        rt_stamp_header(a.u8, a.u16, a.u32, a.i64, _KIND_ACT, self.tag, np.uint32(int(kf)), int(time.time() * 1e9))
-        a.f64[2] = kf * self.h
-        a.f64[3] = 0.0
+        a = self.frames[_F_ACT:_F_ACT + 48]
+        rt_stamp_header(a, a.view(np.uint16), a.view(np.uint32), a.view(np.int64), _KIND_ACT, self.tag,
+                        np.uint32(int(kf)), int(time.time() * 1e9))
+        a.view(np.float64)[3] = 0.0
         try:
-            self.tr.send(self._ch_act, a.buf)
+            self.tr.send(self._ch_act, self.act_view)
         except Exception:  # the bus may be gone: the safe state is best effort
             pass
 
     def run(self) -> RealtimeResult:
         """Run the loop; returns when all cycles ran, the plant is lost, or a stop was requested."""
+        self._warm_up()
         if not self._wait_first():
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
         # loop-safe references: no attribute lookups that allocate inside the loop
-        c, st, ck, cp, h = self.kernel.coef, self.kernel.state, self.kind, self.params, self.h
-        m, a, te, LOG, mem = self.meas, self.act, self.tele, self.log, self.mem
-        m_u8, a_u8, t_u8, m_buf, a_buf, t_buf = m.u8, a.u8, te.u8, m.buf, a.buf, te.buf
+        ws, st, frames, LOG, mem, h = self.ws, self.kernel.state, self.frames, self.log, self.mem, self.h
+        m_buf, a_buf, t_buf, end_buf = self.meas_view, self.act_view, self.tele_view, self.end_buf
         poll, send = self.tr.poll_latest_into, self.tr.send
-        ch_m, ch_a, ch_t = self._ch_meas, self._ch_act, self._ch_tele
-        tag, thb, late_limit, spin = self.tag, self.thb, self.late, self.spin_s
+        ch_m, ch_a, ch_t, ch_e = self._ch_meas, self._ch_act, self._ch_tele, self._ch_end
+        late_limit, spin = self.late, self.spin_s
         n_f = float(self.n)
         lost_after = float(self.timeout_periods)
         mono, wall, perf, sleep = time.monotonic, time.time, time.perf_counter, time.sleep
@@ -310,6 +380,11 @@ class RealtimeController:
                     silent = 0.0
                 else:
                     silent += 1.0
+                    if poll(ch_e, end_buf) == 24:
+                        # the plant finished (or aborted) before our last cycle
+                        if end_buf[16] != 0:
+                            status, message = "plant_aborted", "controller: the plant simulator aborted the run"
+                        break
                     if silent > lost_after:
                         status = "peer_lost"
                         message = (f"controller: lost the plant simulator: no measurement for "
@@ -318,8 +393,7 @@ class RealtimeController:
                         self._safe_state(kf)
                         break
                 ts = perf()
-                code = rt_cycle(m_u8, m_len, c, st, ck, cp, h, kf, wall(), late, prev_step, tag, thb, a_u8, t_u8,
-                                LOG, mem)
+                code = rt_cycle(ws, st, frames, m_len, LOG, kf, wall(), late, prev_step)
                 prev_step = perf() - ts
                 if code == CYCLE_OK or code == CYCLE_DIVERGED:
                     send(ch_a, a_buf)

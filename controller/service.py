@@ -7,15 +7,33 @@ each measurement k the service computes r_k = r(k h), runs one kernel step,
 and publishes actuation k and telemetry k. A repeated measurement k (the
 plant retransmits when an actuation was lost) is answered with the cached
 actuation without stepping again, so a retransmission never changes the
-trajectory. Frames that fail decoding, belong to another run, or carry a
-stale or out-of-order sequence number never reach the kernel; each is
-counted by kind. If the plant stops answering within ``peer_timeout_s``
-the service publishes u = 0 (the safe state) and returns a ``peer_lost``
-status.
+trajectory.
+
+Bad input never reaches the kernel. Each rejected or ignored frame is
+counted by kind in :attr:`ControllerService.counters`:
+
+* codec errors (``bad_length``, ``unknown_kind``, ``bad_version``,
+  ``non_finite``, ``foreign_run``; see :mod:`bus.errors`);
+* ``wrong_channel``: a valid frame whose kind does not belong on the channel
+  it came on (only MEASUREMENT on ``meas``, only END on ``end``);
+* ``duplicate`` (seq = k - 1, answered with the cached actuation),
+  ``stale`` (older) and ``out_of_order`` (ahead of the next expected
+  sample, or past N);
+* ``inconsistent``: a measurement whose time field is not seq * h;
+* ``out_of_range``: a measurement with |x| > ``x_bound`` (a live plant ends
+  the run as diverged before it would send one).
+
+Faults. If the plant stops answering within ``peer_timeout_s`` the service
+publishes u = 0 (the safe state), tells the plant with END status 1 and
+returns ``peer_lost``. If the gains pass ``theta_bound`` (or a step would
+make any value non-finite) the state is left at its last finite value, END
+status 3 is published and the status is ``diverged``: no overflow ever
+reaches the wire or the gains.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -23,19 +41,32 @@ import numpy as np
 
 from bus.codec import (
     ACTUATION_STRUCT,
+    END_STRUCT,
     TELEMETRY_STRUCT,
     End,
     Measurement,
     decode,
     pack_actuation_into,
+    pack_end_into,
     pack_telemetry_into,
 )
 from bus.errors import CodecError
-from bus.transport import Channel, Transport
+from bus.transport import Channel, Received, Transport
 from controller.command import Command, command_value
-from controller.kernel import DirectSTR, kernel_step
+from controller.kernel import NSTATE, DirectSTR, kernel_step
 
-__all__ = ["ControllerResult", "ControllerService", "FrameCounters"]
+__all__ = ["ControllerResult", "ControllerService", "FrameCounters", "END_COMPLETE", "END_PEER_LOST",
+           "END_INTERRUPTED", "END_DIVERGED", "END_STATUS_NAMES"]
+
+# END status codes, shared with the plant simulator (same numbers in plant_sim.service).
+END_COMPLETE = 0
+END_PEER_LOST = 1
+END_INTERRUPTED = 2
+END_DIVERGED = 3
+END_STATUS_NAMES = {END_COMPLETE: "complete", END_PEER_LOST: "peer_lost", END_INTERRUPTED: "interrupted",
+                    END_DIVERGED: "diverged"}
+
+_isfinite = math.isfinite
 
 
 class FrameCounters(dict):
@@ -49,8 +80,8 @@ class FrameCounters(dict):
 class ControllerResult:
     """What the controller saw and did, per sample (arrays of length N + 1).
 
-    ``status`` is ``"complete"``, ``"peer_lost"``, ``"plant_aborted"`` or
-    ``"interrupted"``; ``steps`` counts kernel steps taken.
+    ``status`` is ``"complete"``, ``"peer_lost"``, ``"plant_aborted"``,
+    ``"diverged"`` or ``"interrupted"``; ``steps`` counts kernel steps taken.
     """
 
     status: str
@@ -67,6 +98,7 @@ class ControllerResult:
     counters: dict = field(default_factory=dict)
     message: str = ""
     answered_duplicates: int = 0
+    detect_ns: int = 0
 
 
 class ControllerService:
@@ -89,13 +121,16 @@ class ControllerService:
     linger_s : float
         After answering measurement N, how long to wait for the plant's END
         (answering retransmissions meanwhile) (s).
+    x_bound, theta_bound : float
+        ``limits.x_bound`` (plausibility of a measurement) and
+        ``limits.theta_bound`` (divergence of the gains).
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport: Transport, run_tag: int,
                  n_samples: int, peer_timeout_s: float = 2.0, startup_timeout_s: float = 60.0,
-                 linger_s: float | None = None) -> None:
+                 linger_s: float | None = None, x_bound: float = math.inf,
+                 theta_bound: float = math.inf) -> None:
         self.kernel = kernel
-        self.kernel.reset()
         self.kind, self.params = command.compile()
         self.transport = transport
         self.run_tag = int(run_tag)
@@ -104,6 +139,8 @@ class ControllerService:
         self.peer_timeout_s = float(peer_timeout_s)
         self.startup_timeout_s = float(startup_timeout_s)
         self.linger_s = self.peer_timeout_s if linger_s is None else float(linger_s)
+        self.x_bound = float(x_bound)
+        self.theta_bound = float(theta_bound)
         n = self.N + 1
         # Preallocated: the loop writes into these and allocates no containers.
         self.r = np.full(n, np.nan)
@@ -117,8 +154,23 @@ class ControllerService:
         self.step_ns = np.zeros(n, dtype=np.int64)
         self._act = bytearray(ACTUATION_STRUCT.size)
         self._tele = bytearray(TELEMETRY_STRUCT.size)
-        self.counters = FrameCounters()
+        self._end = bytearray(END_STRUCT.size)
+        self._st_prev = np.zeros(NSTATE)
+        self._st_bad = np.zeros(NSTATE)
         self._stop = False
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to sample 0: initial gains and model state, nothing counted."""
+        self.kernel.reset()
+        self.k_next = 0
+        self.status = "complete"
+        self.message = ""
+        self.dup_answers = 0
+        self.detect_ns = 0
+        self.counters = FrameCounters()
+        self._answered = False  # an actuation is cached in self._act
+        self._overflow_at = -1  # sample at which an overflowed gain update shows
 
     def request_stop(self) -> None:
         """Ask the loop to stop at its next wake-up (signal handlers call this)."""
@@ -127,27 +179,146 @@ class ControllerService:
     def _safe_state(self, seq: int) -> None:
         # u = 0 on the actuation channel: whatever still listens gets a zero command.
         t = seq * self.h
-        pack_actuation_into(self._act, 0, self.run_tag, seq & 0xFFFFFFFF, time.time_ns(), t, 0.0, 0, 0)
         try:
+            pack_actuation_into(self._act, 0, self.run_tag, seq & 0xFFFFFFFF, time.time_ns(), t, 0.0, 0, 0)
             self.transport.send(Channel.ACT, self._act)
         except Exception:  # the bus itself may be gone; the safe state is best effort
             pass
+        self._answered = False
+
+    def _send_end(self, status: int) -> None:
+        # The plant subscribes to END in lockstep: it stops at once instead of timing out.
+        try:
+            pack_end_into(self._end, 0, self.run_tag, self.k_next & 0xFFFFFFFF, time.time_ns(), status)
+            self.transport.send(Channel.END, self._end)
+        except Exception:
+            pass
+
+    def _diverged(self, k: int, what: str) -> bool:
+        self.status = "diverged"
+        self.message = (f"controller: diverged at sample {k} (t = {k * self.h:g} s): {what}; "
+                        f"output set to u = 0 and the run stopped")
+        self.detect_ns = time.time_ns()
+        self._send_end(END_DIVERGED)
+        self._safe_state(k)
+        return True
+
+    def handle(self, rx: Received) -> bool:
+        """Process one received frame; True when the run is over (END, divergence).
+
+        Never raises for any frame content: every bad frame is counted and
+        dropped before it can touch the kernel state.
+        """
+        try:
+            msg = decode(rx.data, self.run_tag)
+        except CodecError as exc:
+            self.counters.add(exc.kind_name)
+            return False
+        if type(msg) is End:
+            if rx.channel is not Channel.END:
+                self.counters.add("wrong_channel")
+                return False
+            if msg.status != END_COMPLETE:
+                name = END_STATUS_NAMES.get(msg.status)
+                if msg.status == END_INTERRUPTED:
+                    self.status = "interrupted"
+                elif msg.status == END_DIVERGED:
+                    self.status = "diverged"
+                else:
+                    self.status = "plant_aborted"
+                self.message = (f"controller: the plant simulator ended the run at sample {msg.seq} with END "
+                                f"status {msg.status} ({name or 'abort'}); output set to u = 0")
+                self.detect_ns = time.time_ns()
+                self._safe_state(self.k_next)
+            return True
+        if type(msg) is not Measurement or rx.channel is not Channel.MEAS:
+            self.counters.add("wrong_channel")
+            return False
+        k = msg.seq
+        k_next = self.k_next
+        if k == k_next and k <= self.N:
+            t = k * self.h
+            if msg.t != t:
+                self.counters.add("inconsistent")
+                return False
+            x1 = msg.x1
+            x2 = msg.x2
+            xb = self.x_bound
+            if not (abs(x1) <= xb and abs(x2) <= xb):
+                self.counters.add("out_of_range")
+                return False
+            st = self.kernel.state
+            r = command_value(self.kind, self.params, t)
+            self.r[k] = r
+            self.x[k, 0] = x1
+            self.x[k, 1] = x2
+            if self._overflow_at == k:
+                # the previous step's update overflowed: these are the gains of sample k (logged,
+                # never installed in the kernel, never sent)
+                bad = self._st_bad
+                self.xm[k, 0], self.xm[k, 1] = bad[0], bad[1]
+                self.theta[k, 0], self.theta[k, 1], self.theta[k, 2] = bad[2], bad[3], bad[4]
+                return self._diverged(k, "the adaptive gains overflowed to a non-finite value")
+            self.xm[k, 0] = st[0]
+            self.xm[k, 1] = st[1]
+            self.theta[k, 0] = st[2]
+            self.theta[k, 1] = st[3]
+            self.theta[k, 2] = st[4]
+            thb = self.theta_bound
+            if not (abs(st[2]) <= thb and abs(st[3]) <= thb and abs(st[4]) <= thb):
+                return self._diverged(k, f"|theta| = {float(np.max(np.abs(st[2:5]))):.6g} passed "
+                                         f"limits.theta_bound = {thb:g}")
+            self._st_prev[:] = st
+            t0 = time.perf_counter_ns()
+            u = kernel_step(self.kernel.coef, st, x1, x2, r)
+            dt_ns = time.perf_counter_ns() - t0
+            if not _isfinite(u):
+                st[:] = self._st_prev  # keep the last finite state; never publish an overflow
+                return self._diverged(k, "the control u overflowed to a non-finite value")
+            if not (_isfinite(st[0]) and _isfinite(st[1]) and _isfinite(st[2]) and _isfinite(st[3])
+                    and _isfinite(st[4])):
+                # u_k (from the gains before the update) is fine and goes out; the overflowed update
+                # is kept aside and the run stops at sample k + 1, as the sampled runner does
+                self._st_bad[:] = st
+                st[:] = self._st_prev
+                self._overflow_at = k + 1
+            tr = self.transport
+            self.u[k] = u
+            self.step_ns[k] = dt_ns
+            self.meas_send_ns[k] = msg.send_ns
+            self.meas_recv_ns[k] = rx.recv_ns
+            send_ns = time.time_ns()
+            self.act_send_ns[k] = send_ns
+            pack_actuation_into(self._act, 0, self.run_tag, k, send_ns, t, u, rx.recv_ns, dt_ns)
+            self._answered = True
+            tr.send(Channel.ACT, self._act)
+            pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, self.xm[k, 0], self.xm[k, 1],
+                                self.theta[k, 0], self.theta[k, 1], self.theta[k, 2])
+            tr.send(Channel.TELE, self._tele)
+            self.k_next = k + 1
+        elif k == k_next - 1:
+            # The plant retransmitted: our actuation was lost. Answer again, do not step again.
+            if self._answered:
+                self.transport.send(Channel.ACT, self._act)
+                self.dup_answers += 1
+            self.counters.add("duplicate")
+        elif k < k_next - 1:
+            self.counters.add("stale")
+        else:
+            self.counters.add("out_of_order")
+        return False
 
     def run(self) -> ControllerResult:
         """Serve measurements until the plant's END, a fault, or a stop request."""
-        st = self.kernel.state
-        c = self.kernel.coef
         tr = self.transport
-        k_next = 0
-        status = "complete"
-        message = ""
-        dup_answers = 0
         last_rx = time.monotonic()
         while True:
             if self._stop:
-                status, message = "interrupted", "controller stopped by signal"
-                self._safe_state(k_next)
+                self.status, self.message = "interrupted", "controller stopped by signal; output set to u = 0"
+                self._send_end(END_INTERRUPTED)  # END first: a live plant must not take the u = 0 as u_k
+                self._safe_state(self.k_next)
                 break
+            k_next = self.k_next
             if k_next == 0:
                 budget = self.startup_timeout_s
             elif k_next > self.N:
@@ -158,64 +329,24 @@ class ControllerService:
             if left <= 0.0:
                 if k_next > self.N:
                     break  # all samples answered; the END was lost or late: done
-                status = "peer_lost"
-                message = (f"controller: lost the plant simulator: no measurement for {budget:g} s "
-                           f"after sample {k_next - 1}; output set to u = 0")
+                self.status = "peer_lost"
+                self.detect_ns = time.time_ns()
+                what = "no measurement at all" if k_next == 0 else f"no measurement {k_next}"
+                self.message = (f"controller: lost the plant simulator: {what} within {budget:g} s "
+                                f"(run.{'startup' if k_next == 0 else 'peer'}_timeout_s); output set to u = 0")
+                self._send_end(END_PEER_LOST)
                 self._safe_state(k_next)
                 break
             rx = tr.recv(min(left, 0.2))
             if rx is None:
                 continue
-            try:
-                msg = decode(rx.data, self.run_tag)
-            except CodecError as exc:
-                self.counters.add(exc.kind_name)
-                continue
-            last_rx = time.monotonic()
-            if isinstance(msg, End):
-                if msg.status != 0:
-                    status, message = "plant_aborted", f"controller: the plant simulator aborted the run (status {msg.status})"
-                    self._safe_state(k_next)
+            before_k, before_dup = self.k_next, self.dup_answers
+            if self.handle(rx):
                 break
-            if not isinstance(msg, Measurement):
-                self.counters.add("wrong_channel")
-                continue
-            k = msg.seq
-            if k == k_next and k <= self.N:
-                t = k * self.h
-                r = command_value(self.kind, self.params, t)
-                self.r[k] = r
-                self.x[k, 0] = msg.x1
-                self.x[k, 1] = msg.x2
-                self.xm[k, 0] = st[0]
-                self.xm[k, 1] = st[1]
-                self.theta[k, 0] = st[2]
-                self.theta[k, 1] = st[3]
-                self.theta[k, 2] = st[4]
-                t0 = time.perf_counter_ns()
-                u = kernel_step(c, st, msg.x1, msg.x2, r)
-                dt_ns = time.perf_counter_ns() - t0
-                self.u[k] = u
-                self.step_ns[k] = dt_ns
-                self.meas_send_ns[k] = msg.send_ns
-                self.meas_recv_ns[k] = rx.recv_ns
-                send_ns = time.time_ns()
-                self.act_send_ns[k] = send_ns
-                pack_actuation_into(self._act, 0, self.run_tag, k, send_ns, t, u, rx.recv_ns, dt_ns)
-                tr.send(Channel.ACT, self._act)
-                pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, self.xm[k, 0], self.xm[k, 1],
-                                    self.theta[k, 0], self.theta[k, 1], self.theta[k, 2])
-                tr.send(Channel.TELE, self._tele)
-                k_next = k + 1
-            elif k == k_next - 1:
-                # The plant retransmitted: our actuation was lost. Answer again, do not step again.
-                tr.send(Channel.ACT, self._act)
-                self.counters.add("duplicate")
-                dup_answers += 1
-            elif k < k_next - 1:
-                self.counters.add("stale")
-            else:
-                self.counters.add("out_of_order")
-        return ControllerResult(status, k_next, self.r, self.xm, self.theta, self.u, self.x, self.meas_send_ns,
-                                self.meas_recv_ns, self.act_send_ns, self.step_ns, dict(self.counters), message,
-                                dup_answers)
+            if self.k_next != before_k or self.dup_answers != before_dup:
+                # only the plant's own traffic (a new sample, a retransmission) proves it is alive;
+                # a stream of bad or stale frames does not keep a dead plant "alive"
+                last_rx = time.monotonic()
+        return ControllerResult(self.status, self.k_next, self.r, self.xm, self.theta, self.u, self.x,
+                                self.meas_send_ns, self.meas_recv_ns, self.act_send_ns, self.step_ns,
+                                dict(self.counters), self.message, self.dup_answers, self.detect_ns)

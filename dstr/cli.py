@@ -6,6 +6,12 @@ mismatch), 2 bad input (config, arguments), 130 interrupted.
 
 from __future__ import annotations
 
+import os
+
+# One OpenBLAS thread: the project's matrices are 2x2 to 4x4, and OpenBLAS's own thread pool
+# beside numba's turns each expm from ~13 us into ~1 ms. Set before NumPy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import json
 import sys

@@ -9,17 +9,25 @@ when stderr is a terminal.
 
 from __future__ import annotations
 
-import argparse
-import csv
-import json
-import sys
-import time
-from pathlib import Path
+import os
 
-from dstr.cli import EXIT_OK
-from dstr.config import ConfigError, load_config
-from dstr.sweep import SweepResult, check_grid, clean_json, run_sweep
-from dstr.system import build_system, n_samples
+# One OpenBLAS thread: the ZOH helper's matrix exponentials are 2x2..4x4, and with
+# OpenBLAS's own threads competing with numba's pool on two cores each expm took
+# 0.2-1.5 ms instead of ~13 us (the boundary scans: 7.8 s -> 0.5 s). Takes effect
+# because `dstr sweep` has not loaded NumPy yet when this module is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from dstr.cli import EXIT_OK  # noqa: E402
+from dstr.config import ConfigError, load_config  # noqa: E402
+from dstr.sweep import SweepResult, check_grid, clean_json, run_sweep  # noqa: E402
+from dstr.system import build_system, n_samples  # noqa: E402
 
 __all__ = ["cmd_sweep", "CSV_COLUMNS", "format_table", "write_csv"]
 
@@ -44,8 +52,8 @@ def write_csv(path: str | Path, res: SweepResult) -> None:
             w.writerow(_row_values(r.as_dict()))
 
 
-def _g(v, fmt: str) -> str:
-    return "-" if v is None else format(v, fmt)
+def _g(v, fmt: str, width: int = 0) -> str:
+    return format("-", f">{width}") if v is None else format(v, fmt)
 
 
 def format_table(res: SweepResult) -> str:
@@ -56,11 +64,11 @@ def format_table(res: SweepResult) -> str:
              f"{'sup|de|':>10} {'|dtheta|':>10}  theta_final"]
     for r in res.rows:
         d = r.as_dict()
-        th = ", ".join(_g(v, ".5f") for v in d["theta_final"])
+        th = ", ".join(_g(v, ".8g" if d["diverged"] else ".8f") for v in d["theta_final"])
         lines.append(
             f"{r.h * 1e3:8.4g} {r.tau * 1e3:8.4g} {'DIVERGED' if d['diverged'] else 'ok':>8} "
-            f"{_g(d['tail_rms_e1'], '12.6g')} {_g(d['max_dV'], '11.3e')} {_g(d['sum_pos_dV'], '11.3e')} "
-            f"{_g(d['sup_dep_e'], '10.3e')} {_g(d['dep_theta'], '10.3e')}  [{th}]"
+            f"{_g(d['tail_rms_e1'], '12.9f', 12)} {_g(d['max_dV'], '11.3e', 11)} {_g(d['sum_pos_dV'], '11.3e', 11)} "
+            f"{_g(d['sup_dep_e'], '10.3e', 10)} {_g(d['dep_theta'], '10.3e', 10)}  [{th}]"
         )
     o = res.orders
     if o:
@@ -100,6 +108,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot create output directory {str(out)!r}: {exc.strerror}") from None
+    if args.json_path not in (None, "-") and not Path(args.json_path).parent.is_dir():
+        raise ConfigError(f"--json {args.json_path!r}: directory {str(Path(args.json_path).parent)!r} does not exist")
     sys_ = build_system(cfg)
     to_stdout = args.json_path == "-"
     human_stream = sys.stderr if to_stdout else sys.stdout

@@ -381,6 +381,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"transport.kind must be one of {TRANSPORTS}, got {cfg.transport.kind!r}")
     if cfg.run.mode not in MODES:
         raise ConfigError(f"run.mode must be one of {MODES}, got {cfg.run.mode!r}")
+    if cfg.run.mode == "realtime" and cfg.transport.kind == "inproc":
+        raise ConfigError(
+            "run.mode = 'realtime' needs a bus transport (transport.kind = 'zenoh' or 'can'): in one process the "
+            "plant and controller threads share the interpreter lock, so the timing would be the interpreter's"
+        )
     r = cfg.run
     for key, v in (
         ("run.peer_timeout_s", r.peer_timeout_s),
@@ -412,6 +417,22 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"transport.can.hop_limit must be 0 on udp_multicast, got {c.hop_limit!r}")
     if not 0 <= c.port <= 65535:
         raise ConfigError(f"transport.can.port must be in 0..65535 (0 = pick per run), got {c.port!r}")
+    # The bus's own checks (endpoint syntax, key prefix, CAN FD, rates), here rather than when a
+    # run has already made its directory: a bad value must stop `dstr run` before anything starts.
+    from bus.errors import TransportConfigError
+    from bus.settings import CanSettings, ZenohSettings
+
+    try:
+        ZenohSettings(mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
+                      multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
+                      key_prefix=z.key_prefix)
+    except TransportConfigError as exc:
+        raise ConfigError(f"transport.zenoh.{exc}") from None
+    try:
+        CanSettings(interface=c.interface, channel=c.channel, port=c.port, hop_limit=c.hop_limit, fd=c.fd,
+                    bitrate=c.bitrate, data_bitrate=c.data_bitrate)
+    except TransportConfigError as exc:
+        raise ConfigError(f"transport.can.{exc}") from None
     sw = cfg.sweep
     for key, vals in (("sweep.h", sw.h), ("sweep.tau", sw.tau)):
         if not vals:
@@ -422,6 +443,12 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sweep.tau values must be >= 0, got {list(sw.tau)}")
     if not sw.duration > 0.0:
         raise ConfigError(f"sweep.duration must be > 0, got {sw.duration!r}")
+    if any(v > sw.duration for v in sw.h):
+        raise ConfigError(f"sweep.h values must not exceed sweep.duration ({sw.duration}), got {list(sw.h)}")
+    if not 0.0 < sw.boundary_tau_at_h <= sw.duration:
+        raise ConfigError(f"sweep.boundary_tau_at_h must be in (0, sweep.duration], got {sw.boundary_tau_at_h!r}")
+    if not sw.boundary_h_at_tau >= 0.0:
+        raise ConfigError(f"sweep.boundary_h_at_tau must be >= 0, got {sw.boundary_h_at_tau!r}")
     if not sw.boundary_tol > 0.0:
         raise ConfigError(f"sweep.boundary_tol must be > 0, got {sw.boundary_tol!r}")
 

@@ -7,11 +7,20 @@ process may hold a Zenoh session), waits for them with timeouts, stops the
 survivor when one side fails, reports each exit status and prints the run's
 summary. ``transport = "inproc"`` runs both services as threads of this
 process instead.
+
+Interrupts. `dstr run` turns SIGINT, SIGTERM and SIGHUP into one orderly
+shutdown: stop the plant and the controller (SIGTERM, wait, SIGKILL after a
+grace period), then let the recorder finalise the MCAP file (SIGINT, wait),
+then report ``interrupted`` (exit 130). Signals are held back while a child
+is being spawned, so no child is ever started without being tracked, and
+further signals during the shutdown do not cut it short. Children also get
+SIGTERM if the launcher itself dies (see :mod:`dstr.processes`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import secrets
@@ -34,7 +43,8 @@ from dstr.endpoints import dump_plan, plan_endpoints
 from dstr.processes import exit_code_for, load_result
 from dstr.system import build_system
 
-__all__ = ["RunOutcome", "new_run_id", "run", "cmd_run", "summarise"]
+__all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise", "summary_text",
+           "install_signal_handlers"]
 
 
 def new_run_id() -> str:
@@ -76,13 +86,82 @@ class RunOutcome:
     plant: dict | None = None
     controller: dict | None = None
     recorder: dict | None = None
+    first_failure: str | None = None
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """:func:`run` was interrupted; every child was stopped and the log finalised first.
+
+    Attributes
+    ----------
+    signame : str
+        ``SIGINT``, ``SIGTERM`` or ``SIGHUP``.
+    exits, messages : dict
+        Exit status and last stderr lines per child role.
+    log : str or None
+        The MCAP log (finalised unless the recorder had to be killed).
+    """
+
+    def __init__(self, signame: str, exits: dict, messages: dict, log: str | None) -> None:
+        super().__init__(signame)
+        self.signame = signame
+        self.exits = exits
+        self.messages = messages
+        self.log = log
+
+
+# Signal deferral: while a child is being spawned (or during the shutdown) a signal is
+# noted instead of raising, so the launcher never loses track of a child it started.
+_deferral = {"depth": 0, "pending": None}
+
+
+def _on_signal(signum, frame) -> None:
+    name = signal.Signals(signum).name
+    if _deferral["depth"]:
+        _deferral["pending"] = _deferral["pending"] or name
+        return
+    raise KeyboardInterrupt(name)
+
+
+def install_signal_handlers() -> dict:
+    """Route SIGINT, SIGTERM and SIGHUP to the launcher's interrupt path (main thread only).
+
+    Returns the previous handlers (for :func:`signal.signal` to restore).
+    """
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        old[sig] = signal.signal(sig, _on_signal)
+    return old
+
+
+@contextlib.contextmanager
+def _signals_deferred(raise_after: bool = True):
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signals are only ever handled on the main thread
+        return
+    _deferral["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferral["depth"] -= 1
+        pending = _deferral["pending"]
+        if _deferral["depth"] == 0:
+            _deferral["pending"] = None
+            if pending and raise_after:
+                raise KeyboardInterrupt(pending)
 
 
 def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | None, dict]:
-    """Metrics of a bus run from the two sides' per-sample records (the one metrics module)."""
+    """Metrics of a bus run from the two sides' per-sample records (the one metrics module).
+
+    A run that a side stopped as ``diverged`` keeps the offending sample (its
+    state or gains past the bound) as the last row, so the metrics say diverged.
+    """
     if plant is None or ctrl is None or "u" not in plant:
         return None, {}  # real-time runs are summarised by dstr.realtime
     n = int(min(plant["steps"], ctrl["steps"]))
+    if "diverged" in (plant.get("status"), ctrl.get("status")) and n < len(plant["x"]):
+        n += 1
     if n == 0:
         return None, {}
     x = plant["x"][:n]
@@ -136,12 +215,12 @@ def _tail(path: Path, n: int = 20) -> str:
 def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
     from bus.settings import InprocSettings
     from bus.transport import open_transport
-    from dstr.processes import SUBSCRIPTIONS, make_controller_service, make_plant_service
+    from dstr.processes import make_controller_service, make_plant_service, subscriptions
 
     s = InprocSettings(hub_name="dstr-inproc")
     results: dict = {}
-    with open_transport(s, run_id, SUBSCRIPTIONS["controller"]) as tc, \
-            open_transport(s, run_id, SUBSCRIPTIONS["plant"]) as tp:
+    with open_transport(s, run_id, subscriptions("controller", cfg.run.mode)) as tc, \
+            open_transport(s, run_id, subscriptions("plant", cfg.run.mode)) as tp:
         ctrl = make_controller_service(cfg, tc, run_id)
         plant = make_plant_service(cfg, tp, run_id)
         th = threading.Thread(target=lambda: results.__setitem__("controller", ctrl.run()), daemon=True)
@@ -163,7 +242,7 @@ def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
 
 
 def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool = True,
-        keep_dir: bool = False, on_spawn=None) -> RunOutcome:
+        keep_dir: bool = False, on_spawn=None, on_plan=None) -> RunOutcome:
     """Run one lockstep experiment over the configured transport.
 
     Parameters
@@ -177,6 +256,16 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
     on_spawn : callable, optional
         ``on_spawn(role, popen)`` after each child starts (tests use it to
         inject faults).
+    on_plan : callable, optional
+        ``on_plan(run_id, plan)`` with the per-run endpoint plan (role ->
+        transport settings) before any child starts (tests use it to open a
+        transport of their own on the run's bus).
+
+    Raises
+    ------
+    RunInterrupted
+        On SIGINT (or SIGTERM/SIGHUP with :func:`install_signal_handlers`),
+        after the children were stopped and the log finalised.
     """
     sys_ = build_system(cfg)
     run_id = new_run_id()
@@ -193,7 +282,10 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
     try:
         cfg_path = run_dir / "config.json"
         cfg_path.write_text(json.dumps(config_to_dict(cfg)))
-        plan_json = dump_plan(plan_endpoints(cfg, run_dir, record))
+        plan = plan_endpoints(cfg, run_dir, record)
+        plan_json = dump_plan(plan)
+        if on_plan is not None:
+            on_plan(run_id, plan)
         log_path = None
         if record:
             Path(cfg.run.log_dir).mkdir(parents=True, exist_ok=True)
@@ -203,10 +295,11 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             out = run_dir / f"{role}.npz"
             err = open(run_dir / f"{role}.err", "w")
             files[role] = err
-            procs[role] = subprocess.Popen(
-                _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
-                stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
-            )
+            with _signals_deferred():
+                procs[role] = subprocess.Popen(
+                    _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
+                    stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
+                )
             if on_spawn is not None:
                 on_spawn(role, procs[role])
             if role in ("record", "controller") and not _wait_file(Path(str(out) + ".ready"), procs[role],
@@ -215,23 +308,25 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
                 for p in procs.values():
                     _stop(p, 2.0)
                 break
-        exits = _supervise(procs, cfg)
+        info: dict = {}
+        exits = _supervise(procs, cfg, on_loop_done=lambda ex: _write_outcome(run_dir, procs, ex), info=info)
         wall = time.perf_counter() - t0
         res = {}
         for role in ("plant", "controller", "record"):
             p = run_dir / f"{role}.npz"
             res[role] = load_result(p) if p.exists() else None
-        msgs = {}
-        for role in procs:
-            files[role].close()
-            text = _tail(run_dir / f"{role}.err")
-            if exits.get(role) not in (0, None) or (res.get(role) or {}).get("message"):
-                msgs[role] = text or (res.get(role) or {}).get("message", "")
-        return _outcome(sys_, run_id, kind, res["plant"], res["controller"], res["record"], exits, msgs, log_path, wall)
-    except KeyboardInterrupt:
-        for p in procs.values():
-            _stop(p, cfg.run.peer_timeout_s + 5.0)
-        raise
+        msgs = _messages(run_dir, procs, files, exits, res)
+        o = _outcome(sys_, run_id, kind, res["plant"], res["controller"], res["record"], exits, msgs, log_path, wall)
+        o.first_failure = info.get("first_failure")
+        return o
+    except KeyboardInterrupt as exc:
+        signame = str(exc) or "SIGINT"
+        with _signals_deferred(raise_after=False):  # further signals must not cut the shutdown short
+            exits = _shutdown(procs, lambda ex: _write_outcome(run_dir, procs, ex, interrupted=signame))
+            res = {r: (load_result(run_dir / f"{r}.npz") if (run_dir / f"{r}.npz").exists() else None)
+                   for r in procs}
+            msgs = _messages(run_dir, procs, files, exits, res)
+        raise RunInterrupted(signame, exits, msgs, log_path) from None
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -243,17 +338,114 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             shutil.rmtree(run_dir, ignore_errors=True)
 
 
-def _supervise(procs: dict, cfg: Config) -> dict:
-    """Wait for plant and controller; stop the survivor if one fails; then stop the recorder."""
+def _messages(run_dir: Path, procs: dict, files: dict, exits: dict, res: dict) -> dict:
+    """Last stderr lines of every child that failed or said something; names a killed one."""
+    msgs = {}
+    for role in procs:
+        if role in files:
+            files[role].close()
+        text = _tail(run_dir / f"{role}.err")
+        code = exits.get(role)
+        if code not in (0, None) or (res.get(role) or {}).get("message"):
+            msgs[role] = text or (res.get(role) or {}).get("message", "")
+        if isinstance(code, int) and code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            note = f"{role} process killed by {name}"
+            msgs[role] = f"{msgs[role]}\n{note}" if msgs.get(role) else note
+    return msgs
+
+
+def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | None = None) -> None:
+    """Hand the loop's statuses and counters to the recorder, which stores them in the log
+    (metadata ``dstr.outcome``) when it finalises: the report then shows them."""
+    if "record" not in procs:
+        return
+    out: dict = {"exits": {r: exits.get(r) for r in ("plant", "controller") if r in exits},
+                 "status": {}, "messages": {}, "counters": {}}
+    if interrupted:
+        out["interrupted_by"] = interrupted
+    for role in ("plant", "controller"):
+        p = run_dir / f"{role}.npz"
+        if not p.exists():
+            out["status"][role] = "no result (process died)"
+            continue
+        try:
+            d = load_result(p)
+        except Exception as exc:  # a torn file must not stop the recorder from finalising
+            out["status"][role] = f"unreadable result: {exc}"
+            continue
+        out["status"][role] = d.get("status")
+        if d.get("message"):
+            out["messages"][role] = d["message"]
+        out["counters"][role] = d.get("counters") or {}
+    target = run_dir / "record.npz.outcome.json"
+    tmp = run_dir / "record.npz.outcome.json.tmp"
+    try:
+        tmp.write_text(json.dumps(out))
+        tmp.replace(target)
+    except OSError:
+        pass
+
+
+def _finalise_recorder(rec: subprocess.Popen, timeout: float = 30.0) -> int:
+    if rec.poll() is None:
+        rec.send_signal(signal.SIGINT)  # finalise the MCAP file
+        try:
+            rec.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            rec.kill()
+            rec.wait(timeout=10)
+    return rec.returncode
+
+
+def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0) -> dict:
+    """Interrupt path: stop plant and controller together, then finalise the recorder."""
+    loop_roles = [r for r in ("plant", "controller") if r in procs]
+    for r in loop_roles:
+        if procs[r].poll() is None:
+            try:
+                procs[r].send_signal(signal.SIGTERM)
+            except OSError:
+                pass
+    end = time.monotonic() + grace
+    for r in loop_roles:
+        try:
+            procs[r].wait(timeout=max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            procs[r].kill()
+            procs[r].wait(timeout=10)
+    exits = {r: procs[r].returncode for r in loop_roles}
+    if on_loop_done is not None:
+        try:
+            on_loop_done(exits)
+        except Exception:
+            pass
+    if "record" in procs:
+        exits["record"] = _finalise_recorder(procs["record"])
+    return exits
+
+
+def _supervise(procs: dict, cfg: Config, on_loop_done=None, info: dict | None = None) -> dict:
+    """Wait for plant and controller; stop the survivor if one fails; then stop the recorder.
+
+    ``on_loop_done(exits)`` runs after the loop processes ended, before the
+    recorder is stopped; ``info["first_failure"]`` names the role whose
+    failure was seen first.
+    """
     loop_roles = [r for r in ("plant", "controller") if r in procs]
     grace = cfg.run.peer_timeout_s + 5.0
     failed_at = None
+    info = {} if info is None else info
     while True:
         codes = {r: procs[r].poll() for r in loop_roles}
         if all(c is not None for c in codes.values()):
             break
         if failed_at is None and any(c not in (None, 0) for c in codes.values()):
             failed_at = time.monotonic()
+            info["first_failure"] = next(r for r, c in codes.items() if c not in (None, 0))
         if failed_at is not None and time.monotonic() - failed_at > grace:
             for r in loop_roles:
                 _stop(procs[r], 2.0)
@@ -262,16 +454,15 @@ def _supervise(procs: dict, cfg: Config) -> dict:
             failed_at = time.monotonic()  # the recorder died: let the loop finish, report it
         time.sleep(0.02)
     exits = {r: procs[r].returncode for r in loop_roles}
+    if failed_at is None and any(c not in (None, 0) for c in exits.values()):
+        info["first_failure"] = next(r for r in loop_roles if exits[r] not in (None, 0))
+    if on_loop_done is not None:
+        try:
+            on_loop_done(exits)
+        except Exception:
+            pass
     if "record" in procs:
-        rec = procs["record"]
-        if rec.poll() is None:
-            rec.send_signal(signal.SIGINT)  # finalise the MCAP file
-            try:
-                rec.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                rec.kill()
-                rec.wait(timeout=10)
-        exits["record"] = rec.returncode
+        exits["record"] = _finalise_recorder(procs["record"])
     return exits
 
 
@@ -279,13 +470,16 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     metrics, arrays = summarise(sys_, plant, ctrl)
     statuses = [d.get("status") for d in (plant, ctrl) if d]
     loop_exits = [exits.get(r) for r in ("plant", "controller")]
-    if plant is None or ctrl is None:
-        status = "failed"
-        statuses = [s for s in statuses if s]
-    elif "interrupted" in statuses:
+    if "interrupted" in statuses:
         status = "interrupted"
+    elif "diverged" in statuses:
+        status = "diverged"
+    elif "peer_lost" in statuses:
+        status = "peer_lost"  # the survivor's verdict (the lost side may have left no result)
+    elif plant is None or ctrl is None:
+        status = "failed"
     elif any(s != "complete" for s in statuses) or any(c not in (0, None) for c in loop_exits):
-        status = "peer_lost" if "peer_lost" in statuses else "failed"
+        status = "failed"
     elif metrics is not None and metrics.diverged:
         status = "diverged"
     else:
@@ -322,6 +516,7 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
         "steps_per_s": round(o.steps_per_s, 1),
         "wall_s": round(o.wall_s, 3),
         "exits": o.exits,
+        "first_failure": o.first_failure,
         "messages": o.messages,
         "counters": o.counters,
         "log": o.log,
@@ -331,7 +526,50 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
     }
 
 
+def summary_text(o: RunOutcome, sys_) -> str:
+    """The human summary of `dstr run` (lockstep)."""
+    m = o.metrics
+    lines = [f"run {o.run_id} over {o.transport}: {o.status}"]
+    for role, code in o.exits.items():
+        lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
+    if o.first_failure:
+        lines.append(f"  first to fail: {o.first_failure}")
+    for role, msg in o.messages.items():
+        for ln in msg.splitlines()[-3:]:
+            lines.append(f"  {role}: {ln}")
+    if m:
+        lines += [
+            "Ideal gains (validation only): " + ", ".join(f"{v:.8f}" for v in sys_.theta_star),
+            "Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in m.theta_final),
+            "Tail RMS of e1 (final quarter): " + ("n/a" if m.tail_rms_e1 is None else f"{m.tail_rms_e1:.9f}"),
+            "Max sampled increase of V: " + ("n/a" if m.max_dV is None else f"{m.max_dV:.6e}"),
+        ]
+    lines.append(f"Steps: {o.steps} in {o.wall_s:.2f} s wall ({o.steps_per_s:,.0f} lockstep steps/s)")
+    if o.counters:
+        lines.append("Frames rejected/ignored, by kind (none reached the controller state or the plant input):")
+        for role, c in o.counters.items():
+            lines.append(f"  {role:<10} " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    else:
+        lines.append("Frames rejected/ignored: none")
+    if o.recorder and o.recorder.get("rejected"):
+        lines.append("Recorder: rejected frames logged to /dstr/rejected: "
+                     + ", ".join(f"{k} {v}" for k, v in sorted(o.recorder["rejected"].items())))
+    if o.log:
+        lines.append(f"Log: {o.log}")
+    return "\n".join(lines)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    on_main = threading.current_thread() is threading.main_thread()
+    old = install_signal_handlers() if on_main else {}
+    try:
+        return _cmd_run(args)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
     cfg = with_overrides(load_config(args.config), h=args.h, tau=args.tau, duration=args.duration,
                          transport=args.transport, mode=args.mode)
     if cfg.run.mode == "realtime":
@@ -345,34 +583,22 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"T={cfg.simulation.duration:g} s ...", file=sys.stderr)
     try:
         o = run(cfg, log=args.log, record=record)
-    except KeyboardInterrupt:
-        print("dstr run: interrupted; children stopped", file=sys.stderr)
+    except RunInterrupted as exc:
+        exits = ", ".join(f"{r} exit {c}" for r, c in exc.exits.items())
+        log_note = ""
+        if exc.log:
+            ok = exc.exits.get("record") == 0
+            log_note = f"; log {'finalised' if ok else 'NOT finalised (recorder exit %s)' % exc.exits.get('record')}: {exc.log}"
+        print(f"dstr run: interrupted by {exc.signame}; children stopped ({exits}){log_note}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"status": "interrupted", "signal": exc.signame, "exits": exc.exits,
+                              "messages": exc.messages, "log": exc.log}))
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:  # before any child started, or an in-process (inproc) run
+        print(f"dstr run: interrupted by {exc or 'SIGINT'}; stopped", file=sys.stderr)
         return EXIT_INTERRUPTED
     out = outcome_json(o, sys_)
-
-    def human() -> str:
-        m = o.metrics
-        lines = [f"run {o.run_id} over {o.transport}: {o.status}"]
-        for role, code in o.exits.items():
-            lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
-        for role, msg in o.messages.items():
-            for ln in msg.splitlines()[-3:]:
-                lines.append(f"  {role}: {ln}")
-        if m:
-            lines += [
-                "Ideal gains (validation only): " + ", ".join(f"{v:.8f}" for v in sys_.theta_star),
-                "Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in m.theta_final),
-                "Tail RMS of e1 (final quarter): " + ("n/a" if m.tail_rms_e1 is None else f"{m.tail_rms_e1:.9f}"),
-                "Max sampled increase of V: " + ("n/a" if m.max_dV is None else f"{m.max_dV:.6e}"),
-            ]
-        lines.append(f"Steps: {o.steps} in {o.wall_s:.2f} s wall ({o.steps_per_s:,.0f} lockstep steps/s)")
-        if o.counters:
-            lines.append(f"Frames rejected/ignored: {o.counters}")
-        if o.log:
-            lines.append(f"Log: {o.log}")
-        return "\n".join(lines)
-
-    emit(out, args.json, human)
+    emit(out, args.json, lambda: summary_text(o, sys_))
     if o.status == "complete":
         return EXIT_OK
     if o.status == "interrupted":

@@ -2,7 +2,9 @@
 
 Each is a thin shell: configure (config, transport, service) -> run -> close,
 then it writes its result (``--out``, an ``.npz``) and exits 0 (complete),
-1 (peer lost, aborted) or 130 (interrupted by SIGINT/SIGTERM).
+1 (peer lost, diverged, aborted) or 130 (interrupted by SIGINT/SIGTERM).
+A child started by the launcher gets SIGTERM if the launcher dies, so no
+child outlives it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dstr.config import load_config
 from dstr.endpoints import load_plan
 from dstr.system import build_system, design_from_config
 
-__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for"]
+__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for", "subscriptions"]
 
 
 def exit_code_for(status: str) -> int:
@@ -103,7 +105,8 @@ def make_plant_service(cfg, transport, run_id):
                              startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action)
     return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), sys_.N,
                         peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
-                        retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action)
+                        retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action,
+                        x_bound=cfg.limits.x_bound)
 
 
 def make_controller_service(cfg, transport, run_id):
@@ -121,10 +124,12 @@ def make_controller_service(cfg, transport, run_id):
         return RealtimeController(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                                   n_samples(cfg.simulation.duration, cfg.simulation.h) + 1,
                                   late_fraction=cfg.run.late_fraction, timeout_periods=cfg.run.timeout_periods,
-                                  startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound)
+                                  startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound,
+                                  spin_s=0.0 if cfg.transport.kind == "inproc" else 2e-4)
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                              n_samples(cfg.simulation.duration, cfg.simulation.h),
-                             peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s)
+                             peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
+                             x_bound=cfg.limits.x_bound, theta_bound=cfg.limits.theta_bound)
 
 
 SUBSCRIPTIONS = {
@@ -134,17 +139,42 @@ SUBSCRIPTIONS = {
 }
 
 
+def subscriptions(role: str, mode: str = "lockstep") -> frozenset:
+    """Channels a role receives. In lockstep the plant also hears the controller's END
+    (lost the plant, interrupted, gains diverged), so it stops at once instead of timing out."""
+    if role == "plant" and mode == "lockstep":
+        return frozenset({Channel.ACT, Channel.END})
+    return SUBSCRIPTIONS[role]
+
+
+def _die_with_parent() -> None:
+    """SIGTERM this child when the launcher dies (even by SIGKILL): it stops cleanly, the
+    recorder finalises its log. Linux prctl(PR_SET_PDEATHSIG); best effort elsewhere."""
+    import ctypes
+    import os
+
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the launcher died before the prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     role = args.command
     cfg = load_config(args.config)
     plan = load_plan(args.endpoints) if args.endpoints else None
     if plan is None:
         raise SystemExit(f"dstr {role}: --endpoints is required (the launcher provides it)")
+    _die_with_parent()
     if role == "record":
         from dstr.recorder import run_recorder
 
         return run_recorder(cfg, plan["record"], args.run_id, args.log, args.out)
-    with open_transport(plan[role], args.run_id, SUBSCRIPTIONS[role]) as tr:
+    with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode)) as tr:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)
         _install_stop(service)

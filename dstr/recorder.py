@@ -5,6 +5,15 @@ writer, metadata) -> run (receive -> decode -> write; flush a chunk every
 ``flush_s``) -> close (finalise the file on SIGINT/SIGTERM or when idle).
 After a SIGKILL the file has no footer, and :func:`dstr.mcaplog.read_log`
 recovers every message up to the last flushed chunk.
+
+Frames that fail decoding, whose kind does not belong on the channel they
+came on (``wrong_channel``) or, in lockstep, whose sequence number lies
+outside the run (``out_of_order``: past N + 1) go to ``/dstr/rejected``
+with the reason, never to the loop's channels; the recorder's result
+counts them by reason. When the launcher hands over the run's outcome
+(statuses, exits and the controller's and plant's frame counters, in
+``<out>.outcome.json``) before stopping the recorder, it is stored as the
+metadata record ``dstr.outcome`` so that `dstr report` can show it.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ from dstr.mcaplog import LogWriter, versions
 __all__ = ["run_recorder", "frame_to_body"]
 
 _CH_KEY = {Channel.MEAS: "meas", Channel.ACT: "act", Channel.TELE: "tele", Channel.END: "end"}
+_CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
 
 def frame_to_body(msg, h: float) -> tuple[str, dict]:
@@ -54,6 +64,17 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
     signal.signal(signal.SIGINT, handler)
     tag = run_tag_for(run_id)
     h = cfg.simulation.h
+    from dstr.system import n_samples
+
+    # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last sample)
+    max_seq = n_samples(cfg.simulation.duration, h) + 1 if cfg.run.mode == "lockstep" else None
+    rejected: dict = {}
+
+    def reject(rx, reason: str) -> None:
+        rejected[reason] = rejected.get(reason, 0) + 1
+        w.write("rejected", {"reason": reason, "channel": rx.channel.value, "length": len(rx.data),
+                             "hex": bytes(rx.data).hex()}, rx.recv_ns, rx.recv_ns, 0)
+
     subscribe = frozenset({Channel.MEAS, Channel.ACT, Channel.TELE, Channel.END})
     idle_limit = max(3.0 * cfg.run.peer_timeout_s, 10.0)
     w = LogWriter(log_path)
@@ -66,9 +87,13 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                                 "started_ns": str(time.time_ns())})
         w.metadata("dstr.versions", versions())
         with open_transport(settings, run_id, subscribe) as tr:
+            _widen_receive_buffer(tr)
             if out:
                 Path(str(out) + ".ready").write_text("ready")
             t_start = time.monotonic()
+            outcome_file = Path(str(out) + ".outcome.json") if out else None
+            outcome_until = 0.0
+            seen_end = False
             last_rx = None
             last_flush = time.monotonic()
             draining_until = None
@@ -76,7 +101,12 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 now = time.monotonic()
                 if stop["flag"] and draining_until is None:
                     draining_until = now + 0.2  # take what is still in flight, then close
-                if draining_until is not None and now >= draining_until:
+                    # a Ctrl-C reaches every process at once: once the loop has ended (an END was
+                    # seen) give the launcher a moment to hand over the run's outcome (it writes it
+                    # when the loop processes have exited)
+                    outcome_until = now + 3.0
+                if draining_until is not None and now >= draining_until and (
+                        outcome_file is None or not seen_end or outcome_file.exists() or now >= outcome_until):
                     break
                 if last_rx is None and now - t_start > cfg.run.startup_timeout_s + idle_limit:
                     print("dstr record: no frame received; closing the log", file=sys.stderr)
@@ -90,19 +120,119 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                     try:
                         msg = decode(rx.data, tag)
                     except CodecError as exc:
-                        w.write("rejected", {"reason": exc.kind_name, "channel": rx.channel.value,
-                                             "length": len(rx.data), "hex": bytes(rx.data).hex()},
-                                rx.recv_ns, rx.recv_ns, 0)
+                        reject(rx, exc.kind_name)
                     else:
-                        key, body = frame_to_body(msg, h)
-                        w.write(key, body, rx.recv_ns, msg.send_ns, msg.seq)
+                        if _CHANNEL_OF[type(msg)] is not rx.channel:
+                            reject(rx, "wrong_channel")
+                        elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
+                            reject(rx, "out_of_order")
+                        else:
+                            key, body = frame_to_body(msg, h)
+                            w.write(key, body, rx.recv_ns, msg.send_ns, msg.seq)
+                            seen_end = seen_end or key == "end"
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
                     last_flush = time.monotonic()
+        _store_outcome(w, out)
+        _store_realtime_timing(w, out)
     finally:
         w.close()
     if out:
         from dstr.processes import save_result_dict
 
-        save_result_dict(out, {"status": "complete", "counts": w.counts, "log": str(log_path)})
+        save_result_dict(out, {"status": "complete", "counts": w.counts, "rejected": rejected,
+                               "log": str(log_path)})
     return 0
+
+
+#: Receive buffer the recorder asks for on udp_multicast [bytes]. The loop's endpoints
+#: recover a lost frame by retransmission; the recorder cannot, and a 2 MiB buffer (the
+#: transport's 1 MiB, doubled by the kernel) rides out only ~0.2 s of a starved recorder
+#: at lockstep rates (each small datagram costs ~1.2 kB of buffer).
+RECORDER_RCVBUF_BYTES = 32 << 20
+
+
+def _widen_receive_buffer(tr) -> int | None:
+    """Grow the recorder's CAN (udp_multicast) socket buffer as far as permitted; returns
+    the effective size, or None when not applicable."""
+    import socket
+
+    from bus.can_transport import CanTransport
+
+    if not isinstance(tr, CanTransport) or tr.settings.interface != "udp_multicast":
+        return None
+    bus = getattr(tr, "_bus", None)
+    try:
+        fd = bus.fileno()
+    except Exception:
+        return None
+    if fd is None or fd < 0:
+        return None
+    with socket.fromfd(fd, socket.AF_INET6, socket.SOCK_DGRAM) as dup:  # a dup: python-can keeps its own
+        try:
+            dup.setsockopt(socket.SOL_SOCKET, 33, RECORDER_RCVBUF_BYTES)  # SO_RCVBUFFORCE (CAP_NET_ADMIN)
+        except OSError:
+            try:
+                limit = int(Path("/proc/sys/net/core/rmem_max").read_text())
+            except (OSError, ValueError):
+                limit = 4 << 20
+            try:
+                dup.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, min(RECORDER_RCVBUF_BYTES, limit))
+            except OSError:
+                pass
+        return dup.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def _store_outcome(w: LogWriter, out: str | None) -> None:
+    """Copy the launcher's outcome file (if it wrote one) into the log as ``dstr.outcome``."""
+    if not out:
+        return
+    p = Path(str(out) + ".outcome.json")
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return
+    w.metadata("dstr.outcome", {k: v for k, v in data.items()})
+
+
+def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
+    """Real-time runs: write the controller's per-cycle timing and the plant's applied actuations.
+
+    The loop processes write their records when they exit, before the
+    launcher stops the recorder, so they are read from the run directory here
+    (off the control loop) instead of being sent over the bus every cycle.
+    """
+    if not out:
+        return
+    import numpy as np
+
+    from dstr.processes import load_result
+
+    run_dir = Path(out).parent
+    c, p = run_dir / "controller.npz", run_dir / "plant.npz"
+    if c.exists():
+        res = load_result(c)
+        if "log" in res:
+            from controller.realtime import LOG_COLUMNS
+
+            col = {n: i for i, n in enumerate(LOG_COLUMNS)}
+            L = res["log"]
+            for k in np.flatnonzero(np.isfinite(L[:, 0])):
+                row = L[k]
+                t_ns = int(row[col["wall_s"]] * 1e9)
+                w.write("timing", {"seq": int(k), "meas_seq": int(row[col["meas_seq"]]),
+                                   "wake_late_s": float(row[col["wake_late_s"]]),
+                                   "meas_age_s": float(row[col["meas_age_s"]]),
+                                   "step_s": float(row[col["step_s"]]) if np.isfinite(row[col["step_s"]]) else 0.0},
+                        t_ns, t_ns, int(k))
+            w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "skipped", "bad_frames",
+                                                             "reused", "gc_collections") if k in res})
+    if p.exists():
+        res = load_result(p)
+        if "events" in res:
+            ev = np.asarray(res["events"]).reshape(-1, 4)
+            base = int(res.get("t0_ns", 0))
+            for i, (ta, u, tm, lat) in enumerate(ev):
+                t_ns = base + int(ta * 1e9)
+                w.write("applied", {"t_apply": float(ta), "u": float(u), "t_meas": float(tm), "latency_s": float(lat)},
+                        t_ns, t_ns, i)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,30 @@ def report_log(path) -> tuple[dict, object, LogArrays, np.ndarray]:
                                f"included) are over the samples present")
     ends = L.messages.get("end", [])
     summary["end_status"] = ends[0]["status"] if ends else None
+    summary["end_status_name"] = END_STATUS_NAMES.get(summary["end_status"]) if ends else None
+    if summary["end_status_name"] == "diverged" and "diverged" in summary:
+        # the offending sample itself is never on the wire (it may not even be finite): END says it
+        summary["diverged"] = True
+        summary["note"] = (summary.get("note", "") + "; " if summary.get("note") else "") + (
+            f"the run stopped as diverged (END status 3) after sample {a.n - 1}")
+    outcome = _metadata_json(L.metadata.get("dstr.outcome"))
+    summary["outcome"] = outcome or None
+    summary["counters"] = (outcome or {}).get("counters", {})
     return summary, sys_, a, V
+
+
+#: END status codes (controller.service / plant_sim.service).
+END_STATUS_NAMES = {0: "complete", 1: "peer_lost", 2: "interrupted", 3: "diverged"}
+
+
+def _metadata_json(md: dict | None) -> dict:
+    out: dict = {}
+    for k, v in (md or {}).items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
 
 
 def _count(items) -> dict:
@@ -188,8 +212,21 @@ def cmd_report(args: argparse.Namespace) -> int:
         lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
                  f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of {s['expected_samples']}",
                  f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
-        if s["rejected"]:
-            lines.append(f"  rejected frames {s['rejected']}")
+        lines.append("  rejected frames in the log, by reason: "
+                     + (", ".join(f"{k} {v}" for k, v in sorted(s["rejected"].items())) or "none"))
+        if s["end_status"] is not None:
+            lines.append(f"  END status {s['end_status']} ({s['end_status_name'] or 'abort'})")
+        out = s["outcome"]
+        if out:
+            st = ", ".join(f"{r} {v}" for r, v in out.get("status", {}).items())
+            ex = ", ".join(f"{r} {v}" for r, v in out.get("exits", {}).items())
+            lines.append(f"  run outcome: {st} (exits: {ex})"
+                         + (f", interrupted by {out['interrupted_by']}" if out.get("interrupted_by") else ""))
+            for role, msg in out.get("messages", {}).items():
+                lines.append(f"    {role}: {msg}")
+            for role, c in s["counters"].items():
+                lines.append(f"  frames rejected/ignored by the {role}: "
+                             + (", ".join(f"{k} {v}" for k, v in sorted(c.items())) or "none"))
         if "theta_final" in s:
             lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
                       "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),

@@ -205,7 +205,7 @@ def run_grid(sys: System, hs: Sequence[float], taus: Sequence[float], duration: 
     ref : ContinuousReference, optional
         For the departure metrics.
     progress : callable, optional
-        Called with the number of samples just completed (for a progress bar).
+        Called with the number of planned samples just completed (for a progress bar).
     n_chunks : int
         The grid is run in about this many batches, so that progress moves.
     """
@@ -231,7 +231,8 @@ def run_grid(sys: System, hs: Sequence[float], taus: Sequence[float], duration: 
             metrics[j] = res.metrics[q]
             finals[j] = res.final[q]
         if progress is not None:
-            progress(int(res.steps.sum()))
+            # planned samples (a diverged lane stops early but its share is done)
+            progress(sum(Ns[ln.h] + 1 for ln in part))
     rows = []
     for ln, m, fin in zip(lanes, metrics, finals):
         dth = None
@@ -298,14 +299,15 @@ def fit_order(h: Sequence[float], y: Sequence[float], quantity: str = "y") -> Fi
 
 
 def sweep_orders(rows: Sequence[SweepRow], tau: float = 0.0, h_max: float = FIT_H_MAX,
-                 dv_h_max: float = FIT_DV_H_MAX) -> dict:
+                 dv_h_max: float = FIT_DV_H_MAX, h_dV: float | None = None) -> dict:
     """Fitted orders at latency ``tau`` (default 0): departures and the max increase of V.
 
     ``sup_dep_e`` and ``dep_theta`` are fitted over bounded runs with h <= h_max;
     if fewer than two such h exist, over the three smallest bounded h (then
     ``asymptotic`` is False). ``max_dV`` is fitted over runs with max_dV > 0,
-    h <= dv_h_max and h >= twice the largest h with max_dV <= 0 (where it is
-    <= 0 there is nothing to fit on a log scale; see :data:`FIT_DV_H_MAX`).
+    h <= dv_h_max and h >= 2 h_V, where h_V is ``h_dV`` (the bisected largest h
+    with max_dV <= 0) if given, else the largest grid h with max_dV <= 0
+    (see :data:`FIT_DV_H_MAX`).
     """
     sel = sorted((r for r in rows if r.tau == tau and not r.metrics.diverged), key=lambda r: r.h)
     out: dict = {"tau": tau, "h_max": h_max}
@@ -317,7 +319,7 @@ def sweep_orders(rows: Sequence[SweepRow], tau: float = 0.0, h_max: float = FIT_
         f = fit_order([r.h for r in use], [get(r) for r in use], name)
         out[name] = None if f is None else f.as_dict()
     nonpos = [r.h for r in sel if r.metrics.max_dV is not None and r.metrics.max_dV <= 0.0]
-    h_from = 2.0 * max(nonpos) if nonpos else 0.0
+    h_from = 2.0 * (h_dV if h_dV is not None else (max(nonpos) if nonpos else 0.0))
     dv = [r for r in sel if h_from <= r.h <= dv_h_max and r.metrics.max_dV is not None and r.metrics.max_dV > 0.0]
     f = fit_order([r.h for r in dv], [r.metrics.max_dV for r in dv], "max_dV")
     out["max_dV"] = None if f is None else f.as_dict()
@@ -573,6 +575,10 @@ def run_sweep(sys: System, hs: Sequence[float], taus: Sequence[float], duration:
     hs, taus = check_grid(hs, taus, duration)
     if not (math.isfinite(tol) and tol > 0.0):
         raise ConfigError(f"sweep.boundary_tol must be finite and > 0 s, got {tol!r}")
+    if boundaries and tau_at_h is not None and not (math.isfinite(tau_at_h) and 0.0 < tau_at_h <= duration):
+        raise ConfigError(f"sweep.boundary_tau_at_h must be a sample period in (0, duration] s, got {tau_at_h!r}")
+    if boundaries and h_at_tau is not None and not (math.isfinite(h_at_tau) and h_at_tau >= 0.0):
+        raise ConfigError(f"sweep.boundary_h_at_tau must be a latency >= 0 s, got {h_at_tau!r}")
     timings: dict = {}
     t0 = time.perf_counter()
     t_end = max(n_samples(duration, h) * h for h in hs)
@@ -581,7 +587,6 @@ def run_sweep(sys: System, hs: Sequence[float], taus: Sequence[float], duration:
     t1 = time.perf_counter()
     rows = run_grid(sys, hs, taus, duration, ref, progress)
     timings["grid"] = time.perf_counter() - t1
-    orders = sweep_orders(rows, 0.0) if 0.0 in taus else {}
     bnd: dict = {}
     t2 = time.perf_counter()
     if boundaries:
@@ -591,6 +596,9 @@ def run_sweep(sys: System, hs: Sequence[float], taus: Sequence[float], duration:
         if tau_at_h is not None:
             bnd["tau_at_h"] = boundary_tau(sys, tau_at_h, duration, tol)
     timings["boundaries"] = time.perf_counter() - t2
+    b_dV = bnd.get("h_dV_at_tau")
+    h_dV = b_dV.lo if (b_dV is not None and b_dV.found and b_dV.fixed == 0.0) else None
+    orders = sweep_orders(rows, 0.0, h_dV=h_dV) if 0.0 in taus else {}
     reference = {"method": ref.method, "t_end": ref.t_end, "nfev": ref.nfev,
                  "departure_norm": "max over components (inf-norm)"}
     return SweepResult(hs, taus, float(duration), rows, orders, bnd, reference, timings)

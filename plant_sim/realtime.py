@@ -42,9 +42,11 @@ class RealtimePlantResult:
         sensor-to-actuator latency (s) = arrival - measurement time].
     """
 
-    __slots__ = ("status", "message", "steps", "x", "meas_send_ns", "events", "counters", "wall_s", "safe_input")
+    __slots__ = ("status", "message", "steps", "x", "meas_send_ns", "events", "counters", "wall_s", "safe_input",
+                 "t0_ns")
 
-    def __init__(self, status, message, steps, x, meas_send_ns, events, counters, wall_s, safe_input):
+    def __init__(self, status, message, steps, x, meas_send_ns, events, counters, wall_s, safe_input, t0_ns=0):
+        self.t0_ns = t0_ns
         self.status = status
         self.message = message
         self.steps = steps
@@ -136,6 +138,7 @@ class RealtimePlant:
         last_act = None
         loss_after = self.timeout_periods * h
         t0 = time.monotonic() + 0.05
+        t0_ns = time.time_ns() + 50_000_000  # plant time 0 on the common clock (ns since the epoch)
         k = 0
         safe = 0.0
         end_at = None
@@ -201,4 +204,4 @@ class RealtimePlant:
         else:
             self._send_end(k, 1 if status == "peer_lost" else 2)
         ev = np.array(events, dtype=float).reshape(-1, 4)
-        return RealtimePlantResult(status, message, k, self.x, self.meas_send_ns, ev, counters, wall, safe)
+        return RealtimePlantResult(status, message, k, self.x, self.meas_send_ns, ev, counters, wall, safe, t0_ns)

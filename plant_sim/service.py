@@ -7,35 +7,50 @@ t_k+1. After actuation N it publishes END. Because the plant decides when
 time advances, the trajectory depends on the config alone: the same config
 gives bit-identical numbers in process, over Zenoh and over CAN.
 
-If no valid actuation k arrives within ``peer_timeout_s`` the controller is
+Faults. If no valid actuation k arrives within ``peer_timeout_s`` (wall
+time: in lockstep a period has no wall-clock meaning) the controller is
 declared lost: the plant applies its safe input (hold the last input or
-zero, ``loss_action``), publishes END with a nonzero status and returns.
+zero, ``loss_action``), publishes END status 1 and returns ``peer_lost``.
+After each step the state is checked against ``x_bound``: past it (or
+non-finite) the run ends with END status 3 and ``diverged`` before any
+overflow reaches the wire. An END from the controller (it lost the plant,
+was interrupted, or its gains diverged) ends the run at once.
+
+Bad frames on the actuation channel never reach the plant input; they are
+counted by kind (codec errors, ``wrong_channel``, ``duplicate``, ``stale``,
+``out_of_order``, ``inconsistent`` -- time field not seq * h).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, decode, pack_end_into, pack_measurement_into
+from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, End, decode, pack_end_into, pack_measurement_into
 from bus.errors import CodecError
 from bus.transport import Channel, Transport
 from plant_sim.exact import ExactPlant
 
-__all__ = ["PlantResult", "PlantService", "END_COMPLETE", "END_PEER_LOST", "END_INTERRUPTED"]
+__all__ = ["PlantResult", "PlantService", "END_COMPLETE", "END_PEER_LOST", "END_INTERRUPTED", "END_DIVERGED"]
 
+# END status codes (the controller service uses the same numbers).
 END_COMPLETE = 0
 END_PEER_LOST = 1
 END_INTERRUPTED = 2
+END_DIVERGED = 3
+_FROM_CONTROLLER = {END_PEER_LOST: ("peer_lost", "the controller lost the plant simulator"),
+                    END_INTERRUPTED: ("interrupted", "the controller was interrupted"),
+                    END_DIVERGED: ("diverged", "the controller's gains diverged")}
 
 
 @dataclass
 class PlantResult:
     """The plant's side of a run (arrays of length N + 1).
 
-    ``status`` is ``"complete"``, ``"peer_lost"`` or ``"interrupted"``;
+    ``status`` is ``"complete"``, ``"peer_lost"``, ``"diverged"`` or ``"interrupted"``;
     ``steps`` counts actuations applied; ``wall_s`` is the lockstep loop's
     wall time from the first measurement to the last actuation.
     """
@@ -51,6 +66,7 @@ class PlantResult:
     counters: dict = field(default_factory=dict)
     message: str = ""
     safe_input: float = 0.0
+    detect_ns: int = 0
 
 
 class PlantService:
@@ -72,11 +88,13 @@ class PlantService:
         Measurement retransmission interval while waiting (s).
     loss_action : {"hold", "zero"}
         Safe input when the controller is lost.
+    x_bound : float
+        ``limits.x_bound``: |x| past it ends the run as diverged.
     """
 
     def __init__(self, plant: ExactPlant, transport: Transport, run_tag: int, n_samples: int,
                  peer_timeout_s: float = 2.0, startup_timeout_s: float = 60.0, retransmit_s: float = 0.05,
-                 loss_action: str = "hold") -> None:
+                 loss_action: str = "hold", x_bound: float = math.inf) -> None:
         if loss_action not in ("hold", "zero"):
             raise ValueError(f"loss_action must be 'hold' or 'zero', got {loss_action!r}")
         self.plant = plant
@@ -89,6 +107,7 @@ class PlantService:
         self.startup_timeout_s = float(startup_timeout_s)
         self.retransmit_s = float(retransmit_s)
         self.loss_action = loss_action
+        self.x_bound = float(x_bound)
         n = self.N + 1
         self.x = np.full((n, 2), np.nan)
         self.u = np.full(n, np.nan)
@@ -97,6 +116,7 @@ class PlantService:
         self._meas = bytearray(MEASUREMENT_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
         self.counters: dict = {}
+        self.detect_ns = 0
         self._stop = False
 
     def request_stop(self) -> None:
@@ -114,6 +134,35 @@ class PlantService:
             except Exception:
                 return
 
+    def _classify(self, rx, k: int):
+        """u_k if ``rx`` is actuation k; else count why not. Returns (u or None, END status or None)."""
+        try:
+            msg = decode(rx.data, self.run_tag)
+        except CodecError as exc:
+            self._count(exc.kind_name)
+            return None, None
+        if type(msg) is End:
+            if rx.channel is not Channel.END:
+                self._count("wrong_channel")
+                return None, None
+            if msg.status in _FROM_CONTROLLER:
+                return None, msg.status
+            self._count("unexpected_end")  # END 0 (or an unknown code) is never the controller's
+            return None, None
+        if type(msg) is not Actuation or rx.channel is not Channel.ACT:
+            self._count("wrong_channel")
+            return None, None
+        if msg.seq == k:
+            if msg.t != k * self.h:
+                self._count("inconsistent")
+                return None, None
+            return msg.u, None
+        if msg.seq < k:
+            self._count("duplicate" if msg.seq == k - 1 else "stale")
+        else:
+            self._count("out_of_order")
+        return None, None
+
     def run(self) -> PlantResult:
         """Run samples 0..N in lockstep with the controller."""
         tr = self.transport
@@ -123,11 +172,21 @@ class PlantService:
         t_start = None
         steps = 0
         safe = 0.0
+        xb = self.x_bound
+        end_code = END_COMPLETE
         for k in range(self.N + 1):
             x1 = float(p.x[0])
             x2 = float(p.x[1])
             self.x[k, 0] = x1
             self.x[k, 1] = x2
+            if not (abs(x1) <= xb and abs(x2) <= xb):
+                # checked before packing: a NaN/inf state would not even encode
+                status = "diverged"
+                self.detect_ns = time.time_ns()
+                message = (f"plant: state diverged at sample {k} (t = {k * self.h:g} s): x = [{x1:.6g}, {x2:.6g}] "
+                           f"passed limits.x_bound = {xb:g}; run stopped")
+                end_code = END_DIVERGED
+                break
             t = k * self.h
             send_ns = time.time_ns()
             self.meas_send_ns[k] = send_ns
@@ -143,12 +202,19 @@ class PlantService:
             while u_k is None:
                 if self._stop:
                     status, message = "interrupted", "plant stopped by signal"
+                    end_code = END_INTERRUPTED
                     break
                 now = time.monotonic()
                 if now >= deadline:
                     status = "peer_lost"
-                    message = (f"plant: lost the controller: no actuation {k} within {budget:g} s; "
-                               f"input {'held at the last value' if self.loss_action == 'hold' else 'set to 0'}")
+                    self.detect_ns = time.time_ns()
+                    end_code = END_PEER_LOST
+                    safe = (float(self.u[k - 1]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
+                    what = "no actuation at all" if k == 0 else f"no actuation {k}"
+                    message = (f"plant: lost the controller: {what} within {budget:g} s "
+                               f"(run.{'startup' if k == 0 else 'peer'}_timeout_s); input "
+                               + (f"held at the last value u = {safe:.6g}" if self.loss_action == "hold"
+                                  else "set to u = 0") + f" (run.loss_action = {self.loss_action})")
                     break
                 if now >= next_retx:
                     # Lost frame, or the controller is not up yet: send measurement k again.
@@ -158,25 +224,18 @@ class PlantService:
                 rx = tr.recv(max(0.0, min(deadline, next_retx) - now))
                 if rx is None:
                     continue
-                try:
-                    msg = decode(rx.data, self.run_tag)
-                except CodecError as exc:
-                    self._count(exc.kind_name)
-                    continue
-                if not isinstance(msg, Actuation):
-                    self._count("wrong_channel")
-                    continue
-                if msg.seq == k:
-                    u_k = msg.u
+                u, end = self._classify(rx, k)
+                if end is not None:
+                    status, why = _FROM_CONTROLLER[end]
+                    self.detect_ns = time.time_ns()
+                    end_code = end
+                    safe = (float(self.u[k - 1]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
+                    message = f"plant: {why} (END status {end} at sample {k}); run stopped"
+                    break
+                if u is not None:
+                    u_k = u
                     self.act_recv_ns[k] = rx.recv_ns
-                elif msg.seq < k:
-                    self._count("duplicate" if msg.seq == k - 1 else "stale")
-                else:
-                    self._count("out_of_order")
             if u_k is None:
-                last = float(self.u[k - 1]) if k > 0 else 0.0
-                safe = last if self.loss_action == "hold" else 0.0
-                self._send_end(k, END_PEER_LOST if status == "peer_lost" else END_INTERRUPTED)
                 break
             self.u[k] = u_k
             steps = k + 1
@@ -185,5 +244,7 @@ class PlantService:
         wall = time.perf_counter() - t_start if t_start is not None else 0.0
         if status == "complete":
             self._send_end(self.N + 1, END_COMPLETE)
+        else:
+            self._send_end(steps, end_code)
         return PlantResult(status, steps, self.x, self.u, self.meas_send_ns, self.act_recv_ns, wall, retx,
-                           dict(self.counters), message, safe)
+                           dict(self.counters), message, safe, self.detect_ns)

@@ -182,14 +182,16 @@ def test_one_step_rejects_what_it_does_not_cover(seed_sys):
 
 def test_max_dV_nonpositive_for_small_h_and_growing_where_positive(seed_sys):
     small = (0.0005, 0.001, 0.002, 0.003)
-    large = (0.0075, 0.01, 0.02, 0.05, 0.1)
+    # From twice the sign change (h_V = 3.869 ms, tests/test_sweep.py) to 100 ms, the
+    # window `dstr sweep` fits over on configs/sweep.toml's grid.
+    large = (0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1)
     res = run_batch(seed_sys, [Lane(h) for h in small + large], duration=40.0)
     dv = np.array([m.max_dV for m in res.metrics])
     assert np.all(dv[: len(small)] <= 0.0), f"max dV at h={small}: {dv[:len(small)]}"  # measured -1.6e-8 .. -3.5e-8
     pos = dv[len(small):]
     assert np.all(pos > 0.0) and np.all(np.diff(pos) > 0.0), f"max dV at h={large}: {pos}"
     f = fit_order(large, pos, "max_dV")
-    # measured 2.281 (local slopes 2.81, 2.35, 2.08, 2.41); the O(h^2) remainder predicts 2
-    # once the -h e'Qe term is negligible.
-    assert 2.2 < f.order < 2.36, f
-    assert math.isclose(pos[1], 5.7009e-7, rel_tol=1e-3), pos[1]  # h = 10 ms
+    # measured 2.187 (local slopes 2.43, 2.22, 2.08, 2.09, 1.94, 3.07); the O(h^2) remainder
+    # predicts 2 once the -h e'Qe term is negligible.
+    assert 2.12 < f.order < 2.26, f
+    assert math.isclose(pos[0], 5.7009e-7, rel_tol=1e-3), pos[0]  # h = 10 ms

@@ -149,6 +149,13 @@ def test_bad_grid_is_a_config_error(hs, taus, T, msg):
         check_grid(hs, taus, T)
 
 
+@pytest.mark.parametrize("kw, msg", [(dict(tol=0.0), "boundary_tol"), (dict(tau_at_h=0.0), "boundary_tau_at_h"),
+                                     (dict(h_at_tau=-1.0), "boundary_h_at_tau")])
+def test_bad_boundary_settings_are_config_errors(seed_sys, kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        run_sweep(seed_sys, (0.01,), (0.0,), 1.0, **kw)
+
+
 def test_sweep_config_file_loads():
     cfg = load_config(ROOT / "configs" / "sweep.toml")
     assert len(cfg.sweep.h) == 16 and len(cfg.sweep.tau) == 16 and min(cfg.sweep.h) >= 1e-3

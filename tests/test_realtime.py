@@ -1,0 +1,144 @@
+"""Real-time mode: the deadline-driven controller loop over Zenoh and CAN, timing in summary and log."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from controller.kernel import kernel_step
+from controller.realtime import _F_SIZE, CYCLE_OK, LOG_COLUMNS, rt_cycle, rt_stamp_header
+from dstr.config import ConfigError, with_overrides
+from dstr.launcher import run
+from dstr.mcaplog import read_log
+from dstr.realtime import realtime_summary
+from tests.conftest import ROOT
+
+FIELDS = ("overruns", "wake_late_p50_s", "wake_late_p99_s", "wake_late_max_s", "latency_p50_s", "latency_p99_s",
+          "step_time_p50_s")
+
+
+def test_rt_cycle_is_the_kernel_bit_for_bit(seed_sys):
+    """The real-time cycle decodes, steps the same law, encodes: u and gains equal kernel_step's."""
+    k1 = seed_sys.controller()
+    k2 = seed_sys.controller()
+    ck, cp = seed_sys.command.compile()
+    ws = np.zeros(30 + cp.size)
+    ws[0:20] = k1.coef
+    ws[26], ws[27], ws[28], ws[29] = k1.h, 77.0, 1e6, float(ck)
+    ws[30:] = cp
+    fr = np.zeros(_F_SIZE, dtype=np.uint8)
+    m = fr[:48]
+    LOG = np.full((500, len(LOG_COLUMNS)), np.nan)
+    rng = np.random.default_rng(1)
+    from controller.command import command_value
+
+    for k in range(500):
+        x1, x2 = rng.normal(size=2)
+        rt_stamp_header(m, m.view(np.uint16), m.view(np.uint32), m.view(np.int64), 1, 77, np.uint32(k), 0)
+        m.view(np.float64)[2:5] = (k * k1.h, x1, x2)
+        code = rt_cycle(ws, k1.state, fr, 48, LOG, float(k), 1.0, 0.0, 0.0)
+        assert code == CYCLE_OK
+        u = kernel_step(k2.coef, k2.state, x1, x2, command_value(ck, cp, k * k1.h))
+        assert fr[48:96].view(np.float64)[3] == u, k
+        assert np.array_equal(k1.state, k2.state), k
+        assert fr[48] == 2 and fr[96] == 3  # actuation and telemetry tags
+
+
+def test_realtime_over_inproc_is_refused(seed_cfg):
+    with pytest.raises(ConfigError, match="needs a bus transport"):
+        with_overrides(seed_cfg, transport="inproc", mode="realtime")
+
+
+@pytest.fixture(scope="module", params=("zenoh", "can"))
+def rt_run(request, seed_cfg, tmp_path_factory):
+    # a shared 2-core test machine: allow more silent periods than the default 3 so that load
+    # spikes from other tests do not end the run; the loss test below uses the default
+    cfg = with_overrides(seed_cfg, transport=request.param, mode="realtime", duration=3.0)
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=200))
+    log = tmp_path_factory.mktemp("rt") / f"{request.param}.mcap"
+    o = run(cfg, record=True, log=str(log))
+    return request.param, cfg, o
+
+
+def test_realtime_run_completes_with_timing(rt_run):
+    tr, cfg, o = rt_run
+    assert o.status == "complete", (o.status, o.messages)
+    s = realtime_summary(cfg, o.plant, o.controller, compare=False)
+    for f in FIELDS:
+        assert f in s and s[f] is not None, f
+    n = int(round(cfg.simulation.duration / cfg.simulation.h)) + 1
+    assert s["cycles"] + s["skipped_cycles"] <= n
+    assert s["cycles"] > 0.8 * n, s["cycles"]
+    assert s["gc_collections_in_loop"] == 0
+    assert 0 < s["latency_p50_s"] < 0.05, s["latency_p50_s"]
+    assert s["step_time_p50_s"] < 1e-3
+    assert s["actuations_applied"] > 0.8 * n
+    assert not s["diverged"] and s["tail_rms_e1"] < 0.5
+
+
+def test_realtime_timing_is_in_the_log(rt_run):
+    tr, cfg, o = rt_run
+    L = read_log(o.log)
+    assert L.complete
+    assert len(L.messages["timing"]) == o.controller["cycles"]
+    assert len(L.messages["applied"]) == len(o.plant["events"])
+    assert "dstr.realtime" in L.metadata
+    t = L.messages["timing"][10]
+    assert set(t) == {"seq", "meas_seq", "wake_late_s", "meas_age_s", "step_s"}
+
+
+def test_realtime_cli_json(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "dstr", "run", "--mode", "realtime", "--transport", "can",
+                        "--duration", "1.0", "--no-log", "--json"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    out = json.loads(p.stdout)
+    for f in FIELDS + ("theta_final", "tail_rms_e1", "steps", "status"):
+        assert f in out, f
+    # 1 s at 1 kHz on a loaded machine: completes, or stops on a detected loss; never hangs or crashes
+    assert out["status"] in ("complete", "peer_lost"), out
+    assert p.returncode == (0 if out["status"] == "complete" else 1)
+
+
+def test_realtime_plant_loss_detected_within_periods(seed_cfg):
+    """SIGKILL the plant: the controller notices within timeout_periods periods and outputs u = 0."""
+    import signal
+    import threading
+
+    cfg = with_overrides(seed_cfg, transport="can", mode="realtime", duration=20.0)
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=50))
+    box = {}
+
+    def hook(role, proc):
+        if role == "plant":
+            def kill():
+                time.sleep(2.0)
+                box["t"] = time.time()
+                proc.send_signal(signal.SIGKILL)
+            threading.Thread(target=kill, daemon=True).start()
+
+    o = run(cfg, record=False, on_spawn=hook)
+    assert o.exits["plant"] == -signal.SIGKILL
+    assert o.exits["controller"] == 1
+    assert "lost the plant simulator" in o.messages["controller"]
+    L = o.controller["log"]
+    last_wall = np.nanmax(L[:, LOG_COLUMNS.index("wall_s")])
+    # the loop ran no longer than the loss window (+ scheduling slack) after the kill
+    assert last_wall - box["t"] < 50 * cfg.simulation.h + 0.5, last_wall - box["t"]
+
+
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed")
+def test_allocation_bench_small_counts():
+    """bench/alloc.py under DHAT: zero heap allocations per step in our controller loop."""
+    p = subprocess.run([sys.executable, "bench/alloc.py", "--json", "--n1", "100", "--n2", "400", "--transports", ""],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1200)
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["loop"]["steps_n2"] > out["loop"]["steps_n1"]
+    assert out["allocs_per_step"] == 0, out
