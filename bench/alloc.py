@@ -41,8 +41,14 @@ __all__ = ["main", "dhat_blocks", "per_step"]
 _TOTAL = re.compile(r"Total:\s+([\d,]+) bytes in ([\d,]+) blocks")
 
 
+# valgrind's virtual CPU reports other features than the host, so numba would miss its cache and
+# compile under valgrind (minutes, and millions of allocations); a generic target keys the cache
+# the same way natively (the warm-up) and under valgrind.
+_NUMBA_ENV = {"NUMBA_CPU_NAME": "generic", "NUMBA_CPU_FEATURES": "", "OPENBLAS_NUM_THREADS": "1"}
+
+
 def _start_dhat(args: list[str], tmp: str, tag: str) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONMALLOC="malloc")
+    env = dict(os.environ, PYTHONMALLOC="malloc", **_NUMBA_ENV)
     cmd = ["valgrind", "--tool=dhat", f"--dhat-out-file={tmp}/{tag}.json", sys.executable,
            str(Path(__file__).resolve()), *args]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
@@ -72,7 +78,7 @@ def dhat_blocks(args: list[str], timeout: float = 900.0) -> tuple[int, str]:
 def per_step(probe: list[str], n1: int, n2: int, timeout: float = 900.0) -> dict:
     """Blocks per step from two probe runs (run side by side, after a warm-up that fills numba's cache)."""
     subprocess.run([sys.executable, str(Path(__file__).resolve()), *probe, "--cycles", "20"], cwd=ROOT,
-                   capture_output=True, timeout=300, check=True)
+                   capture_output=True, timeout=600, check=True, env=dict(os.environ, **_NUMBA_ENV))
     with tempfile.TemporaryDirectory(prefix="dstr-dhat-") as tmp:
         p1 = _start_dhat(probe + ["--cycles", str(n1)], tmp, "n1")
         p2 = _start_dhat(probe + ["--cycles", str(n2)], tmp, "n2")

@@ -123,7 +123,12 @@ class InprocTransport(Transport):
             return
         i = _index(channel)
         frame = None
-        for ep in hub.by_index[i]:
+        eps = hub.by_index[i]
+        j = 0
+        n_eps = len(eps)
+        while j < n_eps:  # indexing, not a for loop: a tuple iterator is a heap object
+            ep = eps[j]
+            j += 1
             if ep._polled[i]:
                 slot = ep._slots[i]
                 n = len(data)

@@ -22,13 +22,17 @@ import gc
 import math
 import time
 
+import ctypes
+
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
+from numba.core.extending import intrinsic
 
 from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
 
-__all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "FrameViews", "rt_stamp_header"]
+__all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
+           "LOG_COLUMNS"]
 
 _VERSION = 1
 _KIND_MEAS = 1
@@ -41,20 +45,6 @@ CYCLE_NO_DATA = 1
 CYCLE_BAD_FRAME = 2
 CYCLE_STALE = 3
 CYCLE_DIVERGED = 4
-
-
-class FrameViews:
-    """One preallocated frame buffer with little-endian views of every field width."""
-
-    __slots__ = ("buf", "u8", "u16", "u32", "i64", "f64")
-
-    def __init__(self, size: int) -> None:
-        self.buf = bytearray(size)
-        self.u8 = np.frombuffer(self.buf, dtype="<u1")
-        self.u16 = np.frombuffer(self.buf, dtype="<u2")
-        self.u32 = np.frombuffer(self.buf, dtype="<u4")
-        self.i64 = np.frombuffer(self.buf, dtype="<i8")
-        self.f64 = np.frombuffer(self.buf, dtype="<f8")
 
 
 @njit(cache=True, nogil=True)
@@ -82,8 +72,64 @@ _F_TELE = 96
 _F_SIZE = 160
 
 
+@intrinsic
+def _f64_ptr(typingctx, addr):
+    """An integer address as a float64 pointer (for carray views of loop buffers)."""
+    sig = types.CPointer(types.float64)(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+
+    return sig, codegen
+
+
+@intrinsic
+def _u8_ptr(typingctx, addr):
+    """An integer address as a uint8 pointer."""
+    sig = types.CPointer(types.uint8)(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint8)))
+
+    return sig, codegen
+
+
+def address_of(buf) -> int:
+    """Address of a bytearray's or a C-contiguous float64 array's first byte (kept alive by the caller)."""
+    if isinstance(buf, bytearray):
+        return ctypes.addressof((ctypes.c_char * len(buf)).from_buffer(buf))
+    if not (buf.flags.c_contiguous and buf.flags.writeable):
+        raise ValueError("loop buffers must be C-contiguous and writeable")
+    return int(buf.ctypes.data)
+
+
+@njit(cache=True, nogil=True)
+def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_rows, m_len, kf, wall_s, late_s,
+                prev_step_s):
+    """:func:`rt_cycle` on buffers given by address.
+
+    Calling a numba function with array arguments allocates a small
+    MemInfo per array for arrays numba did not allocate; with addresses
+    (int objects made once) and bytearray frames the call allocates nothing.
+    """
+    ws = carray(_f64_ptr(ws_addr), (ws_n,))
+    st = carray(_f64_ptr(st_addr), (5,))
+    frames_m = carray(_u8_ptr(m_addr), (48,))
+    frames_a = carray(_u8_ptr(a_addr), (48,))
+    frames_t = carray(_u8_ptr(t_addr), (64,))
+    LOG = carray(_f64_ptr(log_addr), (log_rows, 14))
+    return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_step_s)
+
+
 @njit(cache=True, nogil=True)
 def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s):
+    """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (160 bytes)."""
+    return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + 48], frames[_F_ACT:_F_ACT + 48],
+                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_step_s)
+
+
+@njit(cache=True, nogil=True)
+def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_step_s):
     """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
 
     Parameters
@@ -121,9 +167,6 @@ def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s):
     thb = ws[_WS_THB]
     ck = int(ws[_WS_CK])
     cp = ws[_WS_CP:]
-    m_u8 = frames[_F_MEAS:_F_MEAS + 48]
-    a_u8 = frames[_F_ACT:_F_ACT + 48]
-    t_u8 = frames[_F_TELE:_F_TELE + 64]
     m_u16 = m_u8.view(np.uint16)
     m_u32 = m_u8.view(np.uint32)
     m_i64 = m_u8.view(np.int64)
@@ -269,13 +312,12 @@ class RealtimeController:
         self.spin_s = float(spin_s)
         self.thb = float(theta_bound)
         self.phase = float(phase)
-        # every buffer of the loop, allocated once
-        self.frames_buf = bytearray(_F_SIZE)
-        self.frames = np.frombuffer(self.frames_buf, dtype=np.uint8)
-        fv = memoryview(self.frames_buf)
-        self.meas_view = fv[_F_MEAS:_F_MEAS + 48]
-        self.act_view = fv[_F_ACT:_F_ACT + 48]
-        self.tele_view = fv[_F_TELE:_F_TELE + 64]
+        # every buffer of the loop, allocated once; frames are bytearrays because the transports
+        # copy bytearray to bytearray without allocating (any other source is copied first)
+        self.meas_buf = bytearray(48)
+        self.act_buf = bytearray(48)
+        self.tele_buf = bytearray(64)
+        self.act_arr = np.frombuffer(self.act_buf, dtype=np.uint8)
         self.ws = np.zeros(_WS_CP + self.params.size)
         self.ws[_WS_COEF:_WS_COEF + 20] = kernel.coef
         self.ws[_WS_H] = self.h
@@ -287,6 +329,9 @@ class RealtimeController:
         self.mem[0] = -1.0
         self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
         self.end_buf = bytearray(24)
+        # addresses for rt_cycle_at (the buffers above live as long as this object)
+        self._addr = (address_of(self.ws), self.ws.size, address_of(self.kernel.state), address_of(self.meas_buf),
+                      address_of(self.act_buf), address_of(self.tele_buf), address_of(self.log), self.n)
         self._ch_meas = Channel.MEAS
         self._ch_act = Channel.ACT
         self._ch_tele = Channel.TELE
@@ -300,27 +345,28 @@ class RealtimeController:
     def _wait_first(self) -> bool:
         end = time.monotonic() + self.startup_timeout_s
         while time.monotonic() < end and not self._stop:
-            if self.tr.poll_latest_into(self._ch_meas, self.meas_view) == 48:
+            if self.tr.poll_latest_into(self._ch_meas, self.meas_buf) == 48:
                 return True
             time.sleep(0.0005)
         return False
 
     def _warm_up(self) -> None:
         # compile / load every numba function the loop calls, on copies, before the clock starts
-        fr = np.zeros(_F_SIZE, dtype=np.uint8)
-        m = fr[_F_MEAS:_F_MEAS + 48]
-        rt_stamp_header(m, m.view(np.uint16), m.view(np.uint32), m.view(np.int64), _KIND_MEAS, self.tag,
+        ws, st, log = self.ws.copy(), self.kernel.state.copy(), np.zeros((1, len(LOG_COLUMNS)))
+        m, a, t = bytearray(48), bytearray(48), bytearray(64)
+        mu = np.frombuffer(m, dtype=np.uint8)
+        rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), _KIND_MEAS, self.tag,
                         np.uint32(0), 0)
-        rt_cycle(self.ws.copy(), self.kernel.state.copy(), fr, 48, np.zeros((1, len(LOG_COLUMNS))), 0.0,
-                 time.time(), 0.0, 0.0)
+        rt_cycle_at(address_of(ws), ws.size, address_of(st), address_of(m), address_of(a), address_of(t),
+                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0)
 
     def _safe_state(self, kf: float) -> None:
-        a = self.frames[_F_ACT:_F_ACT + 48]
+        a = self.act_arr
         rt_stamp_header(a, a.view(np.uint16), a.view(np.uint32), a.view(np.int64), _KIND_ACT, self.tag,
                         np.uint32(int(kf)), int(time.time() * 1e9))
         a.view(np.float64)[3] = 0.0
         try:
-            self.tr.send(self._ch_act, self.act_view)
+            self.tr.send(self._ch_act, self.act_buf)
         except Exception:  # the bus may be gone: the safe state is best effort
             pass
 
@@ -331,8 +377,9 @@ class RealtimeController:
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
         # loop-safe references: no attribute lookups that allocate inside the loop
-        ws, st, frames, LOG, mem, h = self.ws, self.kernel.state, self.frames, self.log, self.mem, self.h
-        m_buf, a_buf, t_buf, end_buf = self.meas_view, self.act_view, self.tele_view, self.end_buf
+        LOG, mem, h = self.log, self.mem, self.h
+        ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n = self._addr
+        m_buf, a_buf, t_buf, end_buf = self.meas_buf, self.act_buf, self.tele_buf, self.end_buf
         poll, send = self.tr.poll_latest_into, self.tr.send
         ch_m, ch_a, ch_t, ch_e = self._ch_meas, self._ch_act, self._ch_tele, self._ch_end
         late_limit, spin = self.late, self.spin_s
@@ -350,6 +397,8 @@ class RealtimeController:
         kf = 0.0
         silent = 0.0
         prev_step = 0.0
+        overruns = 0.0
+        skipped = 0.0
         try:
             while kf < n_f:
                 if self._stop:
@@ -364,11 +413,11 @@ class RealtimeController:
                 woke = mono()
                 late = woke - deadline
                 if late > late_limit:
-                    mem[1] += 1.0
+                    overruns += 1.0  # Python floats: a numpy scalar read would allocate
                     if late >= h:
                         # missed whole periods: skip to the current one, do not bunch
                         missed = late // h
-                        mem[2] += missed
+                        skipped += missed
                         kf += missed
                         if kf >= n_f:
                             break
@@ -393,7 +442,7 @@ class RealtimeController:
                         self._safe_state(kf)
                         break
                 ts = perf()
-                code = rt_cycle(ws, st, frames, m_len, LOG, kf, wall(), late, prev_step)
+                code = rt_cycle_at(ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n, m_len, kf, wall(), late, prev_step)
                 prev_step = perf() - ts
                 if code == CYCLE_OK or code == CYCLE_DIVERGED:
                     send(ch_a, a_buf)
@@ -404,6 +453,8 @@ class RealtimeController:
                         break
                 kf += 1.0
         finally:
+            mem[1] = overruns
+            mem[2] = skipped
             gc_after = sum(s["collections"] for s in gc.get_stats())
             gc.enable()
             gc.unfreeze()

@@ -122,6 +122,7 @@ class ZenohConfig:
     gossip_scouting: bool = False
     key_prefix: str = "dstr"
     endpoint: str = "unixsock"
+    extra_json5: tuple[tuple[str, ...], ...] = ()  # (zenoh config path, JSON5 value) pairs, applied last
 
 
 @dataclass(frozen=True)
@@ -425,7 +426,8 @@ def validate(cfg: Config) -> None:
     try:
         ZenohSettings(mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
                       multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
-                      key_prefix=z.key_prefix)
+                      key_prefix=z.key_prefix,
+                      extra_json5=tuple(tuple(p) for p in getattr(z, "extra_json5", ())))
     except TransportConfigError as exc:
         raise ConfigError(f"transport.zenoh.{exc}") from None
     try:

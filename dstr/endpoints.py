@@ -49,7 +49,7 @@ def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
         return {r: s for r in ROLES}
     z = cfg.transport.zenoh
     common = dict(mode=z.mode, multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
-                  key_prefix=z.key_prefix)
+                  key_prefix=z.key_prefix, extra_json5=tuple(tuple(p) for p in z.extra_json5))
     if z.listen or z.connect:
         s = ZenohSettings(listen=tuple(z.listen), connect=tuple(z.connect), **common)
         return {r: s for r in ROLES}

@@ -102,12 +102,14 @@ class RunInterrupted(KeyboardInterrupt):
         The MCAP log (finalised unless the recorder had to be killed).
     """
 
-    def __init__(self, signame: str, exits: dict, messages: dict, log: str | None) -> None:
+    def __init__(self, signame: str, exits: dict, messages: dict, log: str | None,
+                 log_finalised: bool = False) -> None:
         super().__init__(signame)
         self.signame = signame
         self.exits = exits
         self.messages = messages
         self.log = log
+        self.log_finalised = log_finalised
 
 
 # Signal deferral: while a child is being spawned (or during the shutdown) a signal is
@@ -160,7 +162,8 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
     if plant is None or ctrl is None or "u" not in plant:
         return None, {}  # real-time runs are summarised by dstr.realtime
     n = int(min(plant["steps"], ctrl["steps"]))
-    if "diverged" in (plant.get("status"), ctrl.get("status")) and n < len(plant["x"]):
+    diverged = "diverged" in (plant.get("status"), ctrl.get("status"))
+    if diverged and n < len(plant["x"]):
         n += 1
     if n == 0:
         return None, {}
@@ -168,7 +171,16 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
     xm = ctrl["xm"][:n]
     th = ctrl["theta"][:n]
     lim = sys_.cfg.limits
-    m, _ = closed_loop_metrics(x, xm, th, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
+    th_m = th
+    if diverged and n > int(min(plant["steps"], ctrl["steps"])):
+        row = n - 1
+        if np.isfinite(x[row]).all() and np.isfinite(th[row]).all() and np.all(np.abs(x[row]) <= lim.x_bound) \
+                and np.all(np.abs(th[row]) <= lim.theta_bound):
+            # stopped for an overflow inside the step (u_k not finite), not a bound: the sample
+            # counts as the diverged one all the same
+            th_m = th.copy()
+            th_m[row] = np.nan
+    m, _ = closed_loop_metrics(x, xm, th_m, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
                                lim.x_bound, lim.theta_bound)
     return m, {"x": x, "u": plant["u"][:n], "xm": xm, "theta": th, "r": ctrl["r"][:n]}
 
@@ -326,7 +338,8 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             res = {r: (load_result(run_dir / f"{r}.npz") if (run_dir / f"{r}.npz").exists() else None)
                    for r in procs}
             msgs = _messages(run_dir, procs, files, exits, res)
-        raise RunInterrupted(signame, exits, msgs, log_path) from None
+        finalised = exits.get("record") == 0 or (res.get("record") or {}).get("status") == "complete"
+        raise RunInterrupted(signame, exits, msgs, log_path, finalised) from None
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -390,14 +403,22 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
         pass
 
 
-def _finalise_recorder(rec: subprocess.Popen, timeout: float = 30.0) -> int:
+def _finalise_recorder(rec: subprocess.Popen, result: Path | None = None, timeout: float = 30.0) -> int:
+    """SIGINT the recorder and wait for it; SIGKILL after ``timeout``, or 5 s after it wrote
+    its result (it finalises the log before that, so only a hung bus close is cut short)."""
     if rec.poll() is None:
         rec.send_signal(signal.SIGINT)  # finalise the MCAP file
-        try:
-            rec.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            rec.kill()
-            rec.wait(timeout=10)
+        end = time.monotonic() + timeout
+        done_at = None
+        while rec.poll() is None:
+            now = time.monotonic()
+            if done_at is None and result is not None and result.exists():
+                done_at = now
+            if now >= end or (done_at is not None and now - done_at > 5.0):
+                rec.kill()
+                break
+            time.sleep(0.02)
+        rec.wait(timeout=10)
     return rec.returncode
 
 
@@ -424,8 +445,14 @@ def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0) -> dict:
         except Exception:
             pass
     if "record" in procs:
-        exits["record"] = _finalise_recorder(procs["record"])
+        exits["record"] = _finalise_recorder(procs["record"], _record_result(procs["record"]))
     return exits
+
+
+def _record_result(rec: subprocess.Popen) -> Path | None:
+    """The recorder's ``--out`` path, from its command line."""
+    args = rec.args if isinstance(rec.args, list) else []
+    return Path(args[args.index("--out") + 1]) if "--out" in args else None
 
 
 def _supervise(procs: dict, cfg: Config, on_loop_done=None, info: dict | None = None) -> dict:
@@ -462,7 +489,7 @@ def _supervise(procs: dict, cfg: Config, on_loop_done=None, info: dict | None = 
         except Exception:
             pass
     if "record" in procs:
-        exits["record"] = _finalise_recorder(procs["record"])
+        exits["record"] = _finalise_recorder(procs["record"], _record_result(procs["record"]))
     return exits
 
 
@@ -485,8 +512,13 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     else:
         status = "complete"
     if "record" in exits and exits["record"] not in (0, None) and status == "complete":
-        status = "failed"
-        msgs.setdefault("record", f"recorder exited with {exits['record']}")
+        if rec and rec.get("status") == "complete":
+            msgs.setdefault("record", "")
+            msgs["record"] += (f"\nrecorder exited with {exits['record']} after it had finalised the log "
+                               "(its bus close hung)")
+        else:
+            status = "failed"
+            msgs.setdefault("record", f"recorder exited with {exits['record']}")
     steps = int(plant["steps"]) if plant else 0
     pw = float(plant["wall_s"]) if plant else 0.0
     if ctrl and "cycles" in ctrl:
@@ -587,7 +619,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         exits = ", ".join(f"{r} exit {c}" for r, c in exc.exits.items())
         log_note = ""
         if exc.log:
-            ok = exc.exits.get("record") == 0
+            ok = exc.log_finalised
             log_note = f"; log {'finalised' if ok else 'NOT finalised (recorder exit %s)' % exc.exits.get('record')}: {exc.log}"
         print(f"dstr run: interrupted by {exc.signame}; children stopped ({exits}){log_note}", file=sys.stderr)
         if args.json:

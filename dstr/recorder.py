@@ -18,6 +18,7 @@ metadata record ``dstr.outcome`` so that `dstr report` can show it.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import signal
 import sys
@@ -101,6 +102,8 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 now = time.monotonic()
                 if stop["flag"] and draining_until is None:
                     draining_until = now + 0.2  # take what is still in flight, then close
+                    # should closing ever hang, say where (stderr goes into the launcher's report)
+                    faulthandler.dump_traceback_later(8.0, exit=False)
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
                     # seen) give the launcher a moment to hand over the run's outcome (it writes it
                     # when the loop processes have exited)
@@ -133,15 +136,20 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
                     last_flush = time.monotonic()
-        _store_outcome(w, out)
-        _store_realtime_timing(w, out)
+            # Finalise the file (and hand back the result) before the bus is closed: a transport
+            # that is slow to close must not cost the log its summary if the launcher loses
+            # patience and kills us.
+            _store_outcome(w, out)
+            _store_realtime_timing(w, out)
+            w.close()
+            if out:
+                from dstr.processes import save_result_dict
+
+                save_result_dict(out, {"status": "complete", "counts": w.counts, "rejected": rejected,
+                                       "log": str(log_path)})
     finally:
         w.close()
-    if out:
-        from dstr.processes import save_result_dict
-
-        save_result_dict(out, {"status": "complete", "counts": w.counts, "rejected": rejected,
-                               "log": str(log_path)})
+    faulthandler.cancel_dump_traceback_later()
     return 0
 
 

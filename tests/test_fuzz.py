@@ -215,3 +215,24 @@ def test_running_controller_service_survives_a_stream_of_bad_frames():
     assert np.isfinite(svc.kernel.state).all()
     assert res.steps >= 1 and sum(res.counters.values()) > 1000, res.counters
     print(f"live service: {res.steps} steps, status {res.status}, counters {res.counters}")
+
+
+def test_gain_overflow_inside_a_step_stops_at_the_next_sample_with_finite_state():
+    """u_k is finite but the update overflows: u_k goes out, the run stops (diverged) at k + 1,
+    the kernel keeps its last finite gains and nothing non-finite is ever packed."""
+    import dataclasses
+
+    huge = dataclasses.replace(CFG.adaptation, Gamma=((1e300, 0.0, 0.0), (0.0, 1e300, 0.0), (0.0, 0.0, 1e300)))
+    cfg = dataclasses.replace(CFG, adaptation=huge)
+    with open_transport(InprocSettings(hub_name="overflow"), "ovf", frozenset()) as tr:
+        kernel = DirectSTR(design_from_config(cfg), H, (0.0, 0.0, 0.0), (0.0, 0.0))
+        svc = ControllerService(kernel, command_from_config(cfg.command), tr, TAG, 10)
+        m0 = codec.encode(codec.Measurement(0, 1, TAG, 0.0, 1e6, 1e6, 0.0))
+        assert svc.handle(Received(Channel.MEAS, m0, 1)) is False
+        assert svc.k_next == 1 and svc.u[0] == 0.0  # u_0 = theta_0' phi_0 = 0 went out
+        assert np.isfinite(svc.kernel.state).all()
+        m1 = codec.encode(codec.Measurement(1, 2, TAG, H, 1e6, 1e6, 0.0))
+        assert svc.handle(Received(Channel.MEAS, m1, 2)) is True
+        assert svc.status == "diverged" and "overflowed to a non-finite value" in svc.message, svc.message
+        assert svc.k_next == 1 and not np.isfinite(svc.theta[1]).all()  # logged as it was
+        assert np.isfinite(svc.kernel.state).all()

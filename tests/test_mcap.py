@@ -118,7 +118,7 @@ def test_replay_detects_one_altered_actuation_byte(lockstep_runs, tmp_path):
 
 
 def _run_with_recorder_signal(cfg, log, sig, after_s):
-    """Run; send ``sig`` to the recorder ``after_s`` seconds after the plant started."""
+    """Run; send ``sig`` to the recorder once the log holds data and ``after_s`` more seconds passed."""
     box = {}
 
     def hook(role, proc):
@@ -126,6 +126,9 @@ def _run_with_recorder_signal(cfg, log, sig, after_s):
             box["rec"] = proc
         if role == "plant":
             def fire():
+                end = time.monotonic() + 120
+                while time.monotonic() < end and (not Path(log).exists() or Path(log).stat().st_size < 100_000):
+                    time.sleep(0.02)  # the loop is running and being recorded
                 time.sleep(after_s)
                 box["kill_ns"] = time.time_ns()
                 box["rec"].send_signal(sig)
@@ -140,7 +143,7 @@ def _run_with_recorder_signal(cfg, log, sig, after_s):
 def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
     cfg = with_overrides(seed_cfg, transport="can", duration=20.0)
     log = tmp_path / "int.mcap"
-    o, box = _run_with_recorder_signal(cfg, log, sig, 2.5)
+    o, box = _run_with_recorder_signal(cfg, log, sig, 1.0)
     assert o.exits["record"] == 0, o.exits
     with open(log, "rb") as f:
         assert make_reader(f).get_summary() is not None, "not finalised"
@@ -155,7 +158,7 @@ def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
 def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
     cfg = with_overrides(seed_cfg, transport="can", duration=20.0)
     log = tmp_path / "kill.mcap"
-    o, box = _run_with_recorder_signal(cfg, log, signal.SIGKILL, 2.5)
+    o, box = _run_with_recorder_signal(cfg, log, signal.SIGKILL, 1.0)
     assert o.exits["record"] == -signal.SIGKILL, o.exits
     L = read_log(log)
     assert not L.complete  # no footer: read by the recovering stream reader
@@ -169,4 +172,4 @@ def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
     p = dstr("report", str(log), "--json")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
-    assert s["complete_file"] is False and s["samples"] == len(got)
+    assert s["complete_file"] is False and len(got) - 2 <= s["samples"] <= len(got)  # last act/tele may be cut
