@@ -102,7 +102,8 @@ def make_plant_service(cfg, transport, run_id):
 
         return RealtimePlant(sys_.plant, cfg.simulation.h, cfg.simulation.tau, cfg.plant.x0, transport,
                              run_tag_for(run_id), sys_.N, timeout_periods=cfg.run.timeout_periods,
-                             startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action)
+                             startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action,
+                             x_bound=cfg.limits.x_bound)
     return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), sys_.N,
                         peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
                         retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action,

@@ -87,7 +87,9 @@ class RealtimePlant:
     """
 
     def __init__(self, plant: Plant, h: float, tau: float, x0, transport, run_tag: int, n_samples: int,
-                 timeout_periods: int = 3, startup_timeout_s: float = 30.0, loss_action: str = "hold") -> None:
+                 timeout_periods: int = 3, startup_timeout_s: float = 30.0, loss_action: str = "hold",
+                 x_bound: float = 1e6) -> None:
+        self.x_bound = float(x_bound)
         self.A = plant.A
         self.B = plant.B
         self.h = float(h)
@@ -142,6 +144,7 @@ class RealtimePlant:
         k = 0
         safe = 0.0
         end_at = None
+        last_seq = -1
         while True:
             if self._stop:
                 status, message = "interrupted", "plant stopped by signal"
@@ -173,6 +176,11 @@ class RealtimePlant:
                     if not isinstance(msg, Actuation):
                         counters["wrong_channel"] = counters.get("wrong_channel", 0) + 1
                         continue
+                    if msg.seq <= last_seq:
+                        # a replayed or reordered actuation never reaches the input
+                        counters["stale"] = counters.get("stale", 0) + 1
+                        continue
+                    last_seq = msg.seq
                     if first_act is None:
                         first_act = arrival
                     last_act = arrival
@@ -190,6 +198,11 @@ class RealtimePlant:
             if k <= N and t_meas <= now:
                 x = self._advance(x, t_meas - t_last, u_cur)
                 t_last = t_meas
+                if not (abs(x[0]) <= self.x_bound and abs(x[1]) <= self.x_bound):
+                    status = "diverged"
+                    message = (f"plant: state diverged at t = {t_meas:.3f} s: |x| passed limits.x_bound = "
+                               f"{self.x_bound:g} (or is not finite)")
+                    break
                 self.x[k] = x
                 send_ns = time.time_ns()
                 self.meas_send_ns[k] = send_ns
@@ -202,6 +215,6 @@ class RealtimePlant:
         if status == "complete":
             self._send_end(N + 1, 0)
         else:
-            self._send_end(k, 1 if status == "peer_lost" else 2)
+            self._send_end(k, {"peer_lost": 1, "interrupted": 2, "diverged": 3}.get(status, 1))
         ev = np.array(events, dtype=float).reshape(-1, 4)
         return RealtimePlantResult(status, message, k, self.x, self.meas_send_ns, ev, counters, wall, safe, t0_ns)

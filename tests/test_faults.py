@@ -313,6 +313,12 @@ class _Injector(threading.Thread):
 
     def run(self) -> None:
         try:
+            if self.kind == "zenoh":
+                # dial only endpoints that already listen (a failed dial is retried ~1 s later)
+                paths = [ep.split("/", 1)[1] for ep in self.settings.connect]
+                end = time.monotonic() + 60.0
+                while time.monotonic() < end and not all(os.path.exists(p) for p in paths):
+                    time.sleep(0.005)
             with open_transport(self.settings, self.run_id,
                                 frozenset({Channel.MEAS, Channel.ACT, Channel.TELE})) as tr:
                 self._loop(tr)
