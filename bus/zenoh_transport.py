@@ -1,6 +1,11 @@
 """Zenoh transport: one embedded session per endpoint.
 
-Keys are ``{key_prefix}/{run_id}/{channel.value}``.  The session config is
+Keys are ``{key_prefix}/{run_id}/{chunk}`` with chunks ``C_meas``,
+``P_act``, ``O_tele`` and ``CP_end``: the capitals name the audience
+(Controller, Plant, Observers), so that the plant subscribes ``$*P$*`` and
+the controller ``$*C$*`` with one subscriber each (one subscriber keeps
+the frames of one sender in order across channels) and neither receives
+the other's or its own traffic.  The session config is
 always written out in full (:func:`zenoh_config`): scouting off unless
 asked, and ``listen/endpoints`` always set, because an unset list makes a
 peer listen on ``tcp/[::]:0`` (every interface).
@@ -46,6 +51,19 @@ __all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
 _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
 
 
+_CHUNK = {Channel.MEAS: "C_meas", Channel.ACT: "P_act", Channel.TELE: "O_tele", Channel.END: "CP_end"}
+
+
+def _subscription(settings: ZenohSettings, run_id: str, subscribe: frozenset) -> str:
+    """One key expression covering ``subscribe`` and, for the loop's two roles, nothing else."""
+    base = f"{settings.key_prefix}/{run_id}"
+    if subscribe <= {Channel.MEAS, Channel.END}:
+        return f"{base}/$*C$*"
+    if subscribe <= {Channel.ACT, Channel.END}:
+        return f"{base}/$*P$*"
+    return f"{base}/*"
+
+
 def key_expr(settings: ZenohSettings, run_id: str, channel: Channel) -> str:
     """Key expression of one channel of a run.
 
@@ -61,9 +79,9 @@ def key_expr(settings: ZenohSettings, run_id: str, channel: Channel) -> str:
     Returns
     -------
     str
-        ``f"{key_prefix}/{run_id}/{channel.value}"``.
+        ``f"{key_prefix}/{run_id}/{chunk}"`` (chunks in the module doc).
     """
-    return f"{settings.key_prefix}/{run_id}/{channel.value}"
+    return f"{settings.key_prefix}/{run_id}/{_CHUNK[channel]}"
 
 
 def zenoh_config(settings: ZenohSettings) -> "zenoh.Config":
@@ -224,7 +242,7 @@ class ZenohTransport(Transport):
                         put((ch, sample.payload.to_bytes(), _now()))
 
                 self._subscribers.append(self._session.declare_subscriber(
-                    f"{self.settings.key_prefix}/{self.run_id}/*", on_sample))
+                    _subscription(self.settings, self.run_id, self.subscribe), on_sample))
             # One publisher per channel, declared up front and reused;
             # express skips batching (one frame per control step), BLOCK
             # waits for queue room instead of dropping (see module doc).

@@ -73,3 +73,38 @@ def test_concurrent_runs_do_not_hear_each_other(seed_cfg, transport):
         # nothing from the other run was accepted; foreign frames, if any, were counted
         for side in o.counters.values():
             assert set(side) <= {"foreign_run", "duplicate", "stale"}, side
+
+
+def test_shipped_transport_configs_give_the_same_numbers(tmp_path):
+    """configs/can.toml and configs/inproc.toml: the same seed numbers as configs/default.toml."""
+    from dstr.config import load_config
+    from tests.conftest import ROOT
+
+    ref = None
+    for name in ("default", "can", "inproc"):
+        cfg = with_overrides(load_config(ROOT / "configs" / f"{name}.toml"), duration=2.0)
+        o = run(cfg, record=False)
+        assert o.status == "complete", (name, o.messages)
+        if ref is None:
+            ref = o
+        else:
+            assert np.array_equal(o.x, ref.x) and np.array_equal(o.theta, ref.theta), name
+
+
+def test_socketcan_config_runs_where_vcan0_exists():
+    import socket
+
+    from dstr.config import load_config
+    from tests.conftest import ROOT
+
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind(("vcan0",))
+        s.close()
+    except (AttributeError, OSError) as exc:
+        pytest.skip(f"vcan0 not available (no SocketCAN in this kernel: {exc})")
+    cfg = with_overrides(load_config(ROOT / "configs" / "can-socketcan.toml"), duration=2.0)
+    o = run(cfg, record=False)
+    assert o.status == "complete", o.messages
+    ref = run_single(build_system(cfg))
+    assert np.array_equal(o.x, ref.x) and np.array_equal(o.u, ref.u)
