@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import os
+import time
 import sys
 import tempfile
 from pathlib import Path
@@ -35,6 +36,46 @@ __all__ = ["main"]
 ROOT = Path(_HERE).parent
 
 
+def hot_step_times(n: int = 200_000) -> dict:
+    """Per-call time of the kernel step and of the whole real-time cycle, hot in cache (s)."""
+    import numpy as np
+
+    from controller.kernel import kernel_step
+    from controller.realtime import LOG_COLUMNS, address_of, rt_cycle_at, rt_stamp_header
+    from dstr.system import build_system
+
+    sys_ = build_system(load_config(ROOT / "configs" / "default.toml"))
+    k = sys_.controller()
+    ck, cp = sys_.command.compile()
+    ws = np.zeros(30 + cp.size)
+    ws[0:20], ws[26], ws[27], ws[28], ws[29], ws[30:] = k.coef, k.h, 77.0, 1e6, float(ck), cp
+    m, a, t = bytearray(48), bytearray(48), bytearray(64)
+    mu = np.frombuffer(m, dtype=np.uint8)
+    rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), 1, 77, np.uint32(0), 0)
+    log = np.zeros((n + 1, len(LOG_COLUMNS)))
+    args = (address_of(ws), ws.size, address_of(k.state), address_of(m), address_of(a), address_of(t),
+            address_of(log), n + 1)
+    rt_cycle_at(*args, 48, 0.0, 1.0, 0.0, 0.0)
+    kernel_step(k.coef, k.state, 0.1, 0.2, 0.3)
+    out = {}
+    for name in ("kernel_step", "rt_cycle"):
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            if name == "kernel_step":
+                c, st = k.coef, k.state
+                for _ in range(n):
+                    kernel_step(c, st, 0.1, 0.2, 0.3)
+            else:
+                kf = 0.0
+                for _ in range(n):
+                    rt_cycle_at(*args, 48, kf, 1.0, 0.0, 0.0)
+                    kf += 1.0
+            best = min(best, (time.perf_counter() - t0) / n)
+        out[name + "_hot_s"] = best
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -43,6 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout-periods", type=int, default=3)
     args = ap.parse_args(argv)
     rows = {}
+    hot = hot_step_times()
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
@@ -54,7 +96,7 @@ def main(argv=None) -> int:
             s["messages"] = o.messages
             rows[tr] = s
     if args.json:
-        print(json.dumps({"realtime": rows}))
+        print(json.dumps({"realtime": rows, "hot": hot}))
         return 0
     us = lambda v: "n/a" if v is None else f"{v * 1e6:.1f}"
     print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'skipped':>7} {'late p50':>9} {'late p99':>9} "
@@ -65,6 +107,8 @@ def main(argv=None) -> int:
               f"{us(s.get('latency_p50_s')):>8} {us(s.get('latency_p99_s')):>8} {us(s.get('step_time_p50_s')):>8} "
               f"{us(s.get('step_time_p99_s')):>8}")
     print()
+    print(f"hot in cache, per call: kernel_step {hot['kernel_step_hot_s'] * 1e6:.2f} us, whole cycle (decode, "
+          f"step, encode) {hot['rt_cycle_hot_s'] * 1e6:.2f} us")
     for tr, s in rows.items():
         ref = s.get("lockstep_at_measured_latency")
         if "tail_rms_e1" in s:
