@@ -338,7 +338,6 @@ def validate(cfg: Config) -> None:
     model, ``b = 0``, or a Q or Gamma that is not symmetric positive definite
     is rejected here, before any process starts.
     """
-    from controller.command import Command
     from controller.design import DesignError, STRDesign
     from plant_sim.plant import Plant, PlantError
 
@@ -401,38 +400,20 @@ def validate(cfg: Config) -> None:
     if r.loss_action not in ("hold", "zero"):
         raise ConfigError(f"run.loss_action must be 'hold' or 'zero', got {r.loss_action!r}")
     z = cfg.transport.zenoh
-    if z.mode not in ("peer", "client"):
-        raise ConfigError(f"transport.zenoh.mode must be 'peer' or 'client', got {z.mode!r}")
     if z.endpoint not in ("unixsock", "tcp"):
         raise ConfigError(f"transport.zenoh.endpoint must be 'unixsock' or 'tcp', got {z.endpoint!r}")
-    c = cfg.transport.can
-    if c.interface not in ("udp_multicast", "socketcan"):
-        raise ConfigError(f"transport.can.interface must be 'udp_multicast' or 'socketcan', got {c.interface!r}")
-    if c.interface == "udp_multicast":
-        if not c.channel.lower().startswith("ff11:"):
-            raise ConfigError(
-                f"transport.can.channel must be an interface-local IPv6 group in ff11::/16 "
-                f"(frames must never leave the host), got {c.channel!r}"
-            )
-        if c.hop_limit != 0:
-            raise ConfigError(f"transport.can.hop_limit must be 0 on udp_multicast, got {c.hop_limit!r}")
-    if not 0 <= c.port <= 65535:
-        raise ConfigError(f"transport.can.port must be in 0..65535 (0 = pick per run), got {c.port!r}")
-    # The bus's own checks (endpoint syntax, key prefix, CAN FD, rates), here rather than when a
-    # run has already made its directory: a bad value must stop `dstr run` before anything starts.
+    # The bus validates its own settings (mode, endpoints, key prefix; interface, the ff11:: group,
+    # hop limit 0, port, CAN FD): build them here, so a bad value stops `dstr run` before anything
+    # starts, with the key named.
     from bus.errors import TransportConfigError
-    from bus.settings import CanSettings, ZenohSettings
+    from dstr.endpoints import can_settings, zenoh_settings
 
     try:
-        ZenohSettings(mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
-                      multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
-                      key_prefix=z.key_prefix,
-                      extra_json5=tuple(tuple(p) for p in getattr(z, "extra_json5", ())))
+        zenoh_settings(z)
     except TransportConfigError as exc:
         raise ConfigError(f"transport.zenoh.{exc}") from None
     try:
-        CanSettings(interface=c.interface, channel=c.channel, port=c.port, hop_limit=c.hop_limit, fd=c.fd,
-                    bitrate=c.bitrate, data_bitrate=c.data_bitrate)
+        can_settings(cfg.transport.can)
     except TransportConfigError as exc:
         raise ConfigError(f"transport.can.{exc}") from None
     sw = cfg.sweep

@@ -19,11 +19,28 @@ from pathlib import Path
 
 from bus.ports import free_tcp_port, free_udp_port
 from bus.settings import CanSettings, InprocSettings, ZenohSettings, settings_from_dict, settings_to_dict
-from dstr.config import Config
+from dstr.config import CanConfig, Config, ZenohConfig
 
-__all__ = ["ROLES", "plan_endpoints", "dump_plan", "load_plan"]
+__all__ = ["ROLES", "zenoh_settings", "can_settings", "plan_endpoints", "dump_plan", "load_plan"]
 
 ROLES = ("plant", "controller", "record")
+
+
+def zenoh_settings(z: ZenohConfig, listen: tuple | None = None, connect: tuple | None = None) -> ZenohSettings:
+    """The bus settings a ``[transport.zenoh]`` table describes (validated by the bus).
+
+    ``listen`` / ``connect`` replace the table's endpoints (the launcher's per-run plan).
+    """
+    return ZenohSettings(mode=z.mode, listen=tuple(z.listen) if listen is None else listen,
+                         connect=tuple(z.connect) if connect is None else connect,
+                         multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
+                         key_prefix=z.key_prefix, extra_json5=tuple(tuple(p) for p in z.extra_json5))
+
+
+def can_settings(c: CanConfig, port: int | None = None) -> CanSettings:
+    """The bus settings a ``[transport.can]`` table describes; ``port`` replaces its port."""
+    return CanSettings(interface=c.interface, channel=c.channel, port=c.port if port is None else port,
+                       hop_limit=c.hop_limit, fd=c.fd, bitrate=c.bitrate, data_bitrate=c.data_bitrate)
 
 
 def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
@@ -43,15 +60,11 @@ def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
         return {r: s for r in ROLES}
     if kind == "can":
         c = cfg.transport.can
-        port = c.port if c.port else free_udp_port()
-        s = CanSettings(interface=c.interface, channel=c.channel, port=port, hop_limit=c.hop_limit, fd=c.fd,
-                        bitrate=c.bitrate, data_bitrate=c.data_bitrate)
+        s = can_settings(c, port=c.port if c.port else free_udp_port())
         return {r: s for r in ROLES}
     z = cfg.transport.zenoh
-    common = dict(mode=z.mode, multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
-                  key_prefix=z.key_prefix, extra_json5=tuple(tuple(p) for p in z.extra_json5))
     if z.listen or z.connect:
-        s = ZenohSettings(listen=tuple(z.listen), connect=tuple(z.connect), **common)
+        s = zenoh_settings(z)
         return {r: s for r in ROLES}
     if z.endpoint == "unixsock":
         ep_p, ep_c, ep_r = (f"unixsock-stream/{run_dir / n}" for n in ("p.sock", "c.sock", "r.sock"))
@@ -61,9 +74,9 @@ def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:
     # already listen, so every link is up when the plant sends its first frame.
     rec = (ep_r,) if record else ()
     return {
-        "record": ZenohSettings(listen=(ep_r,), **common),
-        "controller": ZenohSettings(listen=(ep_c,), connect=rec, **common),
-        "plant": ZenohSettings(listen=(ep_p,), connect=(ep_c,) + rec, **common),
+        "record": zenoh_settings(z, listen=(ep_r,), connect=()),
+        "controller": zenoh_settings(z, listen=(ep_c,), connect=rec),
+        "plant": zenoh_settings(z, listen=(ep_p,), connect=(ep_c,) + rec),
     }
 
 

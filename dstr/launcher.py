@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import secrets
 import shutil
 import signal
@@ -40,7 +39,7 @@ from dstr.analysis import Metrics, closed_loop_metrics
 from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
 from dstr.config import Config, config_to_dict, load_config, with_overrides
 from dstr.endpoints import dump_plan, plan_endpoints
-from dstr.processes import exit_code_for, load_result
+from dstr.processes import load_result
 from dstr.system import build_system
 
 __all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise", "summary_text",
@@ -438,7 +437,11 @@ def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0) -> dict:
         except subprocess.TimeoutExpired:
             procs[r].kill()
             procs[r].wait(timeout=10)
-    exits = {r: procs[r].returncode for r in loop_roles}
+    return _end_of_loop(procs, {r: procs[r].returncode for r in loop_roles}, on_loop_done)
+
+
+def _end_of_loop(procs: dict, exits: dict, on_loop_done) -> dict:
+    """Plant and controller have ended: hand over their exits, then finalise the recorder."""
     if on_loop_done is not None:
         try:
             on_loop_done(exits)
@@ -483,14 +486,7 @@ def _supervise(procs: dict, cfg: Config, on_loop_done=None, info: dict | None = 
     exits = {r: procs[r].returncode for r in loop_roles}
     if failed_at is None and any(c not in (None, 0) for c in exits.values()):
         info["first_failure"] = next(r for r in loop_roles if exits[r] not in (None, 0))
-    if on_loop_done is not None:
-        try:
-            on_loop_done(exits)
-        except Exception:
-            pass
-    if "record" in procs:
-        exits["record"] = _finalise_recorder(procs["record"], _record_result(procs["record"]))
-    return exits
+    return _end_of_loop(procs, exits, on_loop_done)
 
 
 def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) -> RunOutcome:
@@ -604,15 +600,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     cfg = with_overrides(load_config(args.config), h=args.h, tau=args.tau, duration=args.duration,
                          transport=args.transport, mode=args.mode)
-    if cfg.run.mode == "realtime":
-        from dstr.realtime import cmd_run_realtime
-
-        return cmd_run_realtime(cfg, args)
     sys_ = build_system(cfg)
     record = cfg.run.record and not args.no_log and cfg.transport.kind != "inproc"
     if not args.json:
-        print(f"dstr run: lockstep over {cfg.transport.kind}, h={cfg.simulation.h:g} s, tau={cfg.simulation.tau:g} s, "
-              f"T={cfg.simulation.duration:g} s ...", file=sys.stderr)
+        print(f"dstr run: {cfg.run.mode} over {cfg.transport.kind}, h={cfg.simulation.h:g} s, "
+              f"tau={cfg.simulation.tau:g} s, T={cfg.simulation.duration:g} s ...", file=sys.stderr)
     try:
         o = run(cfg, log=args.log, record=record)
     except RunInterrupted as exc:
@@ -630,7 +622,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"dstr run: interrupted by {exc or 'SIGINT'}; stopped", file=sys.stderr)
         return EXIT_INTERRUPTED
     out = outcome_json(o, sys_)
-    emit(out, args.json, lambda: summary_text(o, sys_))
+    if cfg.run.mode == "realtime":
+        from dstr.realtime import realtime_report
+
+        human = realtime_report(cfg, o, out)
+    else:
+        human = lambda: summary_text(o, sys_)  # noqa: E731
+    emit(out, args.json, human)
     if o.status == "complete":
         return EXIT_OK
     if o.status == "interrupted":

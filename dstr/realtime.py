@@ -1,7 +1,7 @@
 """`dstr run --mode realtime`: the controller on its own clock, the plant on the wall clock.
 
-Same launcher as lockstep (separate processes, per-run endpoints, the MCAP
-recorder), different services. The summary adds the timing figures
+Same launcher and command as lockstep (separate processes, per-run endpoints,
+the MCAP recorder, the same interrupt handling), different services. The summary adds the timing figures
 (overruns, wake-up lateness, sensor-to-actuator latency, step compute time,
 measurement age) and compares the tracking figures with the exact sampled
 loop at tau = the measured median latency.
@@ -9,17 +9,13 @@ loop at tau = the measured median latency.
 
 from __future__ import annotations
 
-import argparse
-import sys
-
 import numpy as np
 
 from dstr.analysis import closed_loop_metrics
-from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
 from dstr.config import Config
 from dstr.system import build_system
 
-__all__ = ["realtime_summary", "cmd_run_realtime", "pct"]
+__all__ = ["realtime_summary", "realtime_report", "pct"]
 
 
 def pct(v, q) -> float | None:
@@ -86,20 +82,11 @@ def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare
     return out
 
 
-def cmd_run_realtime(cfg: Config, args: argparse.Namespace) -> int:
-    from dstr.launcher import outcome_json, run
+def realtime_report(cfg: Config, o, out: dict):
+    """Add the real-time figures to a run's JSON summary ``out``; return its human text function.
 
-    sys_ = build_system(cfg)
-    record = cfg.run.record and not args.no_log and cfg.transport.kind != "inproc"
-    if not args.json:
-        print(f"dstr run: realtime over {cfg.transport.kind}, h={cfg.simulation.h:g} s, "
-              f"T={cfg.simulation.duration:g} s ...", file=sys.stderr)
-    try:
-        o = run(cfg, log=args.log, record=record)
-    except KeyboardInterrupt:
-        print("dstr run: interrupted; children stopped", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    out = outcome_json(o, sys_)
+    A run whose tracking passed the divergence bounds is marked ``diverged``.
+    """
     rt = realtime_summary(cfg, o.plant, o.controller)
     out.update(rt)
     if "theta_final" in rt:
@@ -137,9 +124,4 @@ def cmd_run_realtime(cfg: Config, args: argparse.Namespace) -> int:
             lines.append(f"Log: {o.log}")
         return "\n".join(lines)
 
-    emit(out, args.json, human)
-    if o.status == "complete":
-        return EXIT_OK
-    if o.status == "interrupted":
-        return EXIT_INTERRUPTED
-    return EXIT_FAIL
+    return human
