@@ -46,13 +46,18 @@ def hub_count() -> int:
         return len(_hubs)
 
 
+# Members bound once: ``Channel.MEAS`` on the class allocates on every access (3.11's
+# EnumType lookup), and hashing a member for a dict allocates an int.
+_MEAS, _ACT, _TELE = Channel.MEAS, Channel.ACT, Channel.TELE
+
+
 def _index(channel: Channel) -> int:
-    # identity tests, not a dict: hashing an Enum member allocates an int
-    if channel is Channel.MEAS:
+    """Slot index of a channel (loop-safe: identity tests on module globals)."""
+    if channel is _MEAS:
         return 0
-    if channel is Channel.ACT:
+    if channel is _ACT:
         return 1
-    if channel is Channel.TELE:
+    if channel is _TELE:
         return 2
     return 3
 

@@ -614,6 +614,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
             ok = exc.log_finalised
             log_note = f"; log {'finalised' if ok else 'NOT finalised (recorder exit %s)' % exc.exits.get('record')}: {exc.log}"
         print(f"dstr run: interrupted by {exc.signame}; children stopped ({exits}){log_note}", file=sys.stderr)
+        if exc.log and not exc.log_finalised and exc.messages.get("record"):
+            # say why: the recorder's last words (a hung close dumps its stack there)
+            print("dstr run: recorder said:\n  " + exc.messages["record"].replace("\n", "\n  "), file=sys.stderr)
         if args.json:
             print(json.dumps({"status": "interrupted", "signal": exc.signame, "exits": exc.exits,
                               "messages": exc.messages, "log": exc.log}))

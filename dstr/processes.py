@@ -25,7 +25,8 @@ from dstr.config import load_config
 from dstr.endpoints import load_plan
 from dstr.system import build_system, design_from_config
 
-__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for", "subscriptions"]
+__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for", "subscriptions",
+           "ignore_stop_signals"]
 
 
 def exit_code_for(status: str) -> int:
@@ -91,6 +92,16 @@ def _install_stop(service) -> None:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def ignore_stop_signals() -> None:
+    """Once the service has stopped, a late SIGTERM/SIGINT (the launcher stopping a child that
+    already got the terminal's Ctrl-C) must not kill the exit in progress. Python restores the
+    default action of signals with Python handlers when it finalises, so the exit would show as
+    "killed by SIGTERM"; an ignored signal stays ignored. The launcher's SIGKILL after its grace
+    period still bounds a hung exit."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def make_plant_service(cfg, transport, run_id):
@@ -184,6 +195,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         if args.out:
             Path(str(args.out) + ".ready").write_text("ready")
         result = service.run()
+        ignore_stop_signals()
     if args.out:
         save_result(args.out, result)
     if result.message:

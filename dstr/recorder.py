@@ -136,6 +136,9 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
                     last_flush = time.monotonic()
+            from dstr.processes import ignore_stop_signals
+
+            ignore_stop_signals()  # the loop has ended; a late signal must not kill the finalising
             # Finalise the file (and hand back the result) before the bus is closed: a transport
             # that is slow to close must not cost the log its summary if the launcher loses
             # patience and kills us.
