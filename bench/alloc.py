@@ -166,13 +166,15 @@ def _probe_transport(name: str, cycles: int) -> dict:
                     break
                 time.sleep(0.01)
             got = 0.0
-            mono, send, poll, ch = time.monotonic, ta.send, tb.poll_latest_into, Channel.MEAS
-            for _ in range(cycles):
+            mono, send, poll, ch, sleep = time.monotonic, ta.send, tb.poll_latest_into, Channel.MEAS, time.sleep
+            i, n = 0.0, float(cycles)  # floats: ints above 256 are heap objects
+            while i < n:
                 send(ch, buf)
                 deadline = mono() + 1.0
                 while not poll(ch, out) and mono() < deadline:
-                    pass
+                    sleep(0.0)  # a system call: valgrind runs the library's delivery thread meanwhile
                 got += 1.0
+                i += 1.0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"steps": int(got)}

@@ -3,6 +3,7 @@
 Usage::
 
     python bench/realtime.py [--json] [--duration 60] [--transports zenoh,can] [--timeout-periods 3]
+                             [--sched-fifo] [--cpu N] [--spin S] [--phase F]
 
 Each transport runs the seed config in real-time mode (controller on its own
 monotonic clock with absolute deadlines, plant on the wall clock) for
@@ -82,6 +83,10 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--transports", default="zenoh,can")
     ap.add_argument("--timeout-periods", type=int, default=3)
+    ap.add_argument("--sched-fifo", action="store_true", help="run.sched_fifo = true (the controller at SCHED_FIFO 50)")
+    ap.add_argument("--cpu", type=int, default=None, help="run.cpu_affinity = [CPU] for the controller")
+    ap.add_argument("--spin", type=float, default=None, help="run.spin_s (s; >= h: busy-wait every period)")
+    ap.add_argument("--phase", type=float, default=None, help="run.phase_fraction")
     args = ap.parse_args(argv)
     rows = {}
     hot = hot_step_times()
@@ -89,7 +94,11 @@ def main(argv=None) -> int:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
                                  duration=args.duration, log_dir=tmp)
-            cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=args.timeout_periods))
+            cfg = dataclasses.replace(cfg, run=dataclasses.replace(
+                cfg.run, timeout_periods=args.timeout_periods, sched_fifo=args.sched_fifo,
+                cpu_affinity=() if args.cpu is None else (args.cpu,),
+                spin_s=cfg.run.spin_s if args.spin is None else args.spin,
+                phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase))
             o = run(cfg, record=True)
             s = realtime_summary(cfg, o.plant, o.controller)
             s["status"] = o.status

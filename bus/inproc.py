@@ -12,7 +12,7 @@ import threading
 import time
 
 from bus.settings import InprocSettings
-from bus.transport import Channel, Received, Transport
+from bus.transport import Channel, Received, Transport, channel_index
 
 __all__ = ["InprocTransport", "hub_count"]
 
@@ -44,22 +44,6 @@ def hub_count() -> int:
     """
     with _registry_lock:
         return len(_hubs)
-
-
-# Members bound once: ``Channel.MEAS`` on the class allocates on every access (3.11's
-# EnumType lookup), and hashing a member for a dict allocates an int.
-_MEAS, _ACT, _TELE = Channel.MEAS, Channel.ACT, Channel.TELE
-
-
-def _index(channel: Channel) -> int:
-    """Slot index of a channel (loop-safe: identity tests on module globals)."""
-    if channel is _MEAS:
-        return 0
-    if channel is _ACT:
-        return 1
-    if channel is _TELE:
-        return 2
-    return 3
 
 
 class _Slot:
@@ -126,7 +110,7 @@ class InprocTransport(Transport):
         hub = self._hub
         if hub is None:
             return
-        i = _index(channel)
+        i = channel_index(channel)
         frame = None
         eps = hub.by_index[i]
         j = 0
@@ -152,7 +136,7 @@ class InprocTransport(Transport):
         The first poll of a channel switches its delivery to this endpoint's
         slot; frames queued before that are drained once, the usual way.
         """
-        i = _index(channel)
+        i = channel_index(channel)
         if not self._polled[i]:
             self._polled[i] = True
             return Transport.poll_latest_into(self, channel, buf)

@@ -35,7 +35,7 @@ from bus.settings import CanSettings, InprocSettings, ZenohSettings
 if TYPE_CHECKING:
     from bus.settings import TransportSettings
 
-__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout"]
+__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout", "channel_index"]
 
 
 class Channel(enum.Enum):
@@ -45,6 +45,26 @@ class Channel(enum.Enum):
     ACT = "act"
     TELE = "tele"
     END = "end"
+
+
+# Members bound once: ``Channel.MEAS`` on the class allocates on every access (3.11's
+# EnumType lookup), and hashing a member (a dict key) allocates an int.
+_MEAS, _ACT, _TELE = Channel.MEAS, Channel.ACT, Channel.TELE
+
+
+def channel_index(channel: Channel) -> int:
+    """Index of ``channel`` in ``tuple(Channel)`` (loop-safe: no allocation).
+
+    Transports keep per-channel state in tuples indexed by this, not in dicts
+    keyed by the member, so the send and poll paths allocate nothing of ours.
+    """
+    if channel is _MEAS:
+        return 0
+    if channel is _ACT:
+        return 1
+    if channel is _TELE:
+        return 2
+    return 3
 
 
 @dataclass(frozen=True, slots=True)

@@ -44,11 +44,12 @@ import zenoh
 
 from bus.errors import TransportConfigError, TransportError
 from bus.settings import ZenohSettings, is_loopback_endpoint
-from bus.transport import Channel, Received, Transport
+from bus.transport import Channel, Received, Transport, channel_index
 
 __all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
 
 _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
+_DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
 
 
 _CHUNK = {Channel.MEAS: "C_meas", Channel.ACT: "P_act", Channel.TELE: "O_tele", Channel.END: "CP_end"}
@@ -213,6 +214,7 @@ class ZenohTransport(Transport):
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._session = None
         self._publishers: dict[Channel, Any] = {}
+        self._by_index: tuple = ()  # publishers in channel_index order (the send path)
         self._subscribers: list[Any] = []
 
     def effective_settings(self) -> dict[str, Any]:
@@ -250,6 +252,7 @@ class ZenohTransport(Transport):
                 self._publishers[ch] = self._session.declare_publisher(
                     self.key_expr(ch), express=True,
                     congestion_control=zenoh.CongestionControl.BLOCK)
+            self._by_index = tuple(self._publishers[ch] for ch in Channel)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
 
@@ -260,6 +263,7 @@ class ZenohTransport(Transport):
             except Exception:  # already gone with the session; nothing to free
                 pass
         self._publishers.clear()
+        self._by_index = ()
         self._subscribers.clear()
         session, self._session = self._session, None
         if session is not None:
@@ -270,13 +274,16 @@ class ZenohTransport(Transport):
 
     def _send(self, channel: Channel, data) -> None:
         try:
-            self._publishers[channel].put(data if isinstance(data, bytes) else bytes(data))
+            # by index, not by member: hashing an Enum member allocates; zenoh takes bytearray as is
+            self._by_index[channel_index(channel)].put(data if type(data) in _DIRECT else bytes(data))
         except zenoh.ZError as exc:
             raise TransportError(f"zenoh put on {channel.value} failed: {exc}") from exc
 
     def _recv(self, timeout: float) -> Received | None:
         try:
             if timeout <= 0.0:
+                if self._queue.empty():  # a raised queue.Empty would allocate on every empty poll
+                    return None
                 ch, data, recv_ns = self._queue.get_nowait()
             else:
                 ch, data, recv_ns = self._queue.get(timeout=timeout)

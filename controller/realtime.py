@@ -26,13 +26,15 @@ import ctypes
 
 import numpy as np
 from numba import carray, njit, types
+from llvmlite import ir
+from numba.core import cgutils
 from numba.core.extending import intrinsic
 
 from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
 
 __all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
-           "LOG_COLUMNS"]
+           "spin_until", "LOG_COLUMNS"]
 
 _VERSION = 1
 _KIND_MEAS = 1
@@ -92,6 +94,36 @@ def _u8_ptr(typingctx, addr):
         return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint8)))
 
     return sig, codegen
+
+
+@intrinsic
+def _monotonic_s(typingctx):
+    """CLOCK_MONOTONIC in seconds (the clock of ``time.monotonic``), read in compiled code."""
+    sig = types.float64()
+
+    def codegen(context, builder, signature, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        ts_t = ir.LiteralStructType([i64, i64])  # struct timespec on 64-bit Linux
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i32, [i32, ts_t.as_pointer()]),
+                                            "clock_gettime")
+        ts = cgutils.alloca_once(builder, ts_t)
+        builder.call(fn, [ir.Constant(i32, 1), ts])  # CLOCK_MONOTONIC = 1
+        dbl = ir.DoubleType()
+        sec = builder.sitofp(builder.load(cgutils.gep_inbounds(builder, ts, 0, 0)), dbl)
+        nsec = builder.sitofp(builder.load(cgutils.gep_inbounds(builder, ts, 0, 1)), dbl)
+        return builder.fadd(sec, builder.fmul(nsec, ir.Constant(dbl, 1e-9)))
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True)
+def spin_until(deadline_s):
+    """Busy-wait until ``time.monotonic() >= deadline_s`` with the interpreter lock released
+    (the bus's delivery thread runs meanwhile); returns the time it saw (s). Loop-safe."""
+    now = _monotonic_s()
+    while now < deadline_s:
+        now = _monotonic_s()
+    return now
 
 
 def address_of(buf) -> int:
@@ -359,6 +391,7 @@ class RealtimeController:
                         np.uint32(0), 0)
         rt_cycle_at(address_of(ws), ws.size, address_of(st), address_of(m), address_of(a), address_of(t),
                     address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0)
+        spin_until(0.0)
 
     def _safe_state(self, kf: float) -> None:
         a = self.act_arr
@@ -408,9 +441,7 @@ class RealtimeController:
                 now = mono()
                 if deadline - now > spin:
                     sleep(deadline - now - spin)
-                while mono() < deadline:
-                    pass
-                woke = mono()
+                woke = spin_until(deadline)
                 late = woke - deadline
                 if late > late_limit:
                     overruns += 1.0  # Python floats: a numpy scalar read would allocate

@@ -162,6 +162,8 @@ class RunConfig:
     late_fraction: float = 0.1
     cpu_affinity: tuple[int, ...] = ()
     sched_fifo: bool = False
+    spin_s: float = 1.0e-3
+    phase_fraction: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -397,6 +399,10 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"{key} must be > 0, got {v!r}")
     if r.timeout_periods < 1:
         raise ConfigError(f"run.timeout_periods must be >= 1, got {r.timeout_periods!r}")
+    if not (math.isfinite(r.spin_s) and r.spin_s >= 0.0):
+        raise ConfigError(f"run.spin_s must be a finite time >= 0 s (>= h: never sleep), got {r.spin_s!r}")
+    if not 0.0 <= r.phase_fraction < 1.0:
+        raise ConfigError(f"run.phase_fraction must be in [0, 1), got {r.phase_fraction!r}")
     if r.loss_action not in ("hold", "zero"):
         raise ConfigError(f"run.loss_action must be 'hold' or 'zero', got {r.loss_action!r}")
     z = cfg.transport.zenoh

@@ -118,8 +118,12 @@ class LogWriter:
         self._f.flush()
 
     def write(self, key: str, body: dict, log_time: int, publish_time: int, seq: int) -> None:
-        """Append one message on channel ``key``."""
-        self._w.add_message(self._ids[key], log_time=log_time, data=json.dumps(body).encode(),
+        """Append one message on channel ``key`` (``log_time``, ``publish_time``: ns since the epoch)."""
+        self.write_json(key, json.dumps(body).encode(), log_time, publish_time, seq)
+
+    def write_json(self, key: str, data: bytes, log_time: int, publish_time: int, seq: int) -> None:
+        """Append one message whose body is already UTF-8 JSON."""
+        self._w.add_message(self._ids[key], log_time=log_time, data=data,
                             publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
         self.counts[key] += 1
 

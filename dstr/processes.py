@@ -68,22 +68,54 @@ def load_result(path: str | Path) -> dict:
     return out
 
 
-def _realtime_hygiene(cfg) -> None:
-    """CPU affinity and SCHED_FIFO from config where permitted (warn and go on where not)."""
+def _timer_slack(ns: int = 1) -> None:
+    """Ask for precise timed waits (Linux PR_SET_TIMERSLACK; SCHED_OTHER's default is 50 µs,
+    by which every sleep and every timed bus wait may overshoot). Best effort, no privilege."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, ctypes.c_ulong(ns), 0, 0, 0)  # PR_SET_TIMERSLACK = 29
+    except (OSError, AttributeError):
+        pass
+
+
+#: SCHED_FIFO priorities with ``run.sched_fifo``: the controller's loop above the plant
+#: simulator's (both below the kernel's own threads at 99 and the RT throttle's reserve).
+FIFO_PRIORITY = {"controller": 50, "plant": 49}
+
+
+def _realtime_hygiene(cfg, role: str) -> None:
+    """CPU affinity (controller) and SCHED_FIFO (controller and plant simulator) from config,
+    for the loop's thread, where permitted; warn and go on where not."""
     import os
 
-    if cfg.run.cpu_affinity:
+    if role == "controller" and cfg.run.cpu_affinity:
         try:
             os.sched_setaffinity(0, set(cfg.run.cpu_affinity))
         except (OSError, ValueError) as exc:
             print(f"dstr controller: warning: cannot set CPU affinity {list(cfg.run.cpu_affinity)}: {exc}",
                   file=sys.stderr)
-    if cfg.run.sched_fifo:
+    if cfg.run.sched_fifo and role in FIFO_PRIORITY:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY[role]))
         except (OSError, AttributeError) as exc:
-            print(f"dstr controller: warning: SCHED_FIFO not permitted here ({exc}); running SCHED_OTHER",
+            print(f"dstr {role}: warning: SCHED_FIFO not permitted here ({exc}); running SCHED_OTHER",
                   file=sys.stderr)
+            return
+        throttle = _rt_runtime_us()
+        if role == "controller" and cfg.run.spin_s >= cfg.simulation.h and throttle is not None and throttle >= 0:
+            print(f"dstr controller: warning: SCHED_FIFO with run.spin_s >= h busy-waits every period at "
+                  f"real-time priority; the kernel's RT throttle (kernel.sched_rt_runtime_us = {throttle}) will "
+                  "stall the loop for tens of ms each second. Use run.spin_s < h with SCHED_FIFO.",
+                  file=sys.stderr)
+
+
+def _rt_runtime_us() -> int | None:
+    """kernel.sched_rt_runtime_us (-1: no RT throttling), or None where unknown."""
+    try:
+        return int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _install_stop(service) -> None:
@@ -137,7 +169,7 @@ def make_controller_service(cfg, transport, run_id):
                                   n_samples(cfg.simulation.duration, cfg.simulation.h) + 1,
                                   late_fraction=cfg.run.late_fraction, timeout_periods=cfg.run.timeout_periods,
                                   startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound,
-                                  spin_s=0.0 if cfg.transport.kind == "inproc" else 2e-4)
+                                  spin_s=cfg.run.spin_s, phase=cfg.run.phase_fraction)
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                              n_samples(cfg.simulation.duration, cfg.simulation.h),
                              peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
@@ -190,8 +222,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)
         _install_stop(service)
-        if role == "controller" and cfg.run.mode == "realtime":
-            _realtime_hygiene(cfg)
+        if cfg.run.mode == "realtime":
+            _timer_slack()
+            _realtime_hygiene(cfg, role)
         if args.out:
             Path(str(args.out) + ".ready").write_text("ready")
         result = service.run()

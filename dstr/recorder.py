@@ -31,10 +31,35 @@ from bus.transport import Channel, open_transport
 from dstr.config import Config, config_to_dict
 from dstr.mcaplog import LogWriter, versions
 
-__all__ = ["run_recorder", "frame_to_body"]
+__all__ = ["run_recorder", "frame_to_body", "frame_json"]
 
 _CH_KEY = {Channel.MEAS: "meas", Channel.ACT: "act", Channel.TELE: "tele", Channel.END: "end"}
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
+
+
+# The same JSON as ``json.dumps(frame_to_body(msg, h)[1])``, formatted in one step: %r of a
+# float is its shortest round-trip repr, which is what json writes (the decoder has already
+# refused non-finite values), and the recorder's cost per message is what logging costs.
+_FMT_MEAS = '{"seq": %d, "t": %r, "x1": %r, "x2": %r, "u_applied": %r, "send_ns": %d}'
+_FMT_ACT = '{"seq": %d, "t": %r, "u": %r, "meas_recv_ns": %d, "step_ns": %d, "send_ns": %d}'
+_FMT_TELE = ('{"seq": %d, "t": %r, "r": %r, "xm1": %r, "xm2": %r, "theta1": %r, "theta2": %r, '
+             '"theta_r": %r, "send_ns": %d}')
+_FMT_END = '{"seq": %d, "status": %d, "send_ns": %d}'
+
+
+def frame_json(msg, h: float) -> tuple[str, bytes]:
+    """The channel key and UTF-8 JSON of a decoded frame (equal to ``frame_to_body``'s, dumped)."""
+    t = type(msg)
+    if t is Measurement:
+        return "meas", (_FMT_MEAS % (msg.seq, msg.t, msg.x1, msg.x2, msg.u_applied, msg.send_ns)).encode()
+    if t is Actuation:
+        return "act", (_FMT_ACT % (msg.seq, msg.t, msg.u, msg.meas_recv_ns, msg.step_ns, msg.send_ns)).encode()
+    if t is Telemetry:
+        return "tele", (_FMT_TELE % (msg.seq, msg.seq * h, msg.r, msg.xm1, msg.xm2, msg.th1, msg.th2, msg.thr,
+                                     msg.send_ns)).encode()
+    if t is End:
+        return "end", (_FMT_END % (msg.seq, msg.status, msg.send_ns)).encode()
+    raise TypeError(t)
 
 
 def frame_to_body(msg, h: float) -> tuple[str, dict]:
@@ -56,6 +81,7 @@ def frame_to_body(msg, h: float) -> tuple[str, dict]:
 def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | None,
                  flush_s: float = 0.05) -> int:
     """Record every frame of run ``run_id`` into ``log_path`` until stopped or idle."""
+    _lower_priority()
     stop = {"flag": False}
 
     def handler(signum, frame):
@@ -130,8 +156,8 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
                         else:
-                            key, body = frame_to_body(msg, h)
-                            w.write(key, body, rx.recv_ns, msg.send_ns, msg.seq)
+                            key, body = frame_json(msg, h)
+                            w.write_json(key, body, rx.recv_ns, msg.send_ns, msg.seq)
                             seen_end = seen_end or key == "end"
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
@@ -154,6 +180,22 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
         w.close()
     faulthandler.cancel_dump_traceback_later()
     return 0
+
+
+#: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
+#: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
+#: (a nice 10 process weighs ~1/9 of a nice 0 one in CFS); the recorder catches up from its
+#: receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop waits on the bus.
+RECORDER_NICE = 10
+
+
+def _lower_priority() -> None:
+    import os
+
+    try:
+        os.nice(RECORDER_NICE)
+    except (OSError, AttributeError) as exc:  # not permitted or not POSIX: record at normal priority
+        print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
 
 
 #: Receive buffer the recorder asks for on udp_multicast [bytes]. The loop's endpoints

@@ -9,11 +9,13 @@ what the config adds on purpose.
 
 Loss of the controller (no actuation for ``timeout_periods`` periods after
 the first one) puts the input in the safe state (hold or zero), publishes
-END with a nonzero status and returns ``peer_lost``.
+END with a nonzero status and returns ``peer_lost``. The garbage collector
+is frozen and disabled for the loop, as in the controller.
 """
 
 from __future__ import annotations
 
+import gc
 import time
 from collections import deque
 
@@ -128,6 +130,19 @@ class RealtimePlant:
                 return
 
     def run(self) -> RealtimePlantResult:
+        # A collection of the interpreter's heap (numpy, scipy, zenoh) stops this process for
+        # tens of ms: longer than the controller's loss window. The loop's garbage is acyclic
+        # (tuples of floats), so reference counting frees it and the collector can wait.
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            return self._run()
+        finally:
+            gc.enable()
+            gc.unfreeze()
+
+    def _run(self) -> RealtimePlantResult:
         h, N = self.h, self.N
         x = self.x0.copy()
         u_cur = 0.0

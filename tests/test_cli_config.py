@@ -38,6 +38,8 @@ def test_continuous_json():
         (lambda s: s.replace("h = 0.001 ", "h = -0.001 "), "simulation.h must be > 0"),
         (lambda s: s.replace("tau = 0.0 ", "tau = -1.0 "), "simulation.tau must be >= 0"),
         (lambda s: s.replace('kind = "zenoh"', 'kind = "carrier-pigeon"'), "transport.kind must be one of"),
+        (lambda s: s + "\n[run]\nspin_s = -1e-4\n", "run.spin_s must be a finite time >= 0"),
+        (lambda s: s + "\n[run]\nphase_fraction = 1.5\n", "run.phase_fraction must be in [0, 1)"),
     ],
 )
 def test_bad_config_exit_2_names_the_problem(tmp_path, edit, needle):

@@ -173,3 +173,32 @@ def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["complete_file"] is False and len(got) - 2 <= s["samples"] <= len(got)  # last act/tele may be cut
+
+
+def test_recorder_json_is_exactly_json_dumps_of_the_frame():
+    """The recorder's one-step formatter writes the bytes json.dumps would, for every kind."""
+    from hypothesis import given, settings, strategies as st
+
+    from bus.codec import Actuation, End, Measurement, Telemetry
+    from dstr.recorder import frame_json, frame_to_body
+
+    fin = st.floats(allow_nan=False, allow_infinity=False)
+    i64 = st.integers(min_value=0, max_value=2 ** 63 - 1)
+    seq = st.integers(min_value=0, max_value=2 ** 32 - 1)
+    tag = st.integers(min_value=0, max_value=2 ** 16 - 1)
+    msgs = st.one_of(
+        st.builds(Measurement, seq, i64, tag, fin, fin, fin, fin),
+        st.builds(Actuation, seq, i64, tag, fin, fin, i64, i64),
+        st.builds(Telemetry, seq, i64, tag, fin, fin, fin, fin, fin, fin),
+        st.builds(End, seq, i64, tag, st.integers(min_value=0, max_value=255)),
+    )
+
+    @settings(max_examples=2000, deadline=None)
+    @given(msgs, st.sampled_from([0.001, 0.0123, 1e-4]))
+    def check(msg, h):
+        key, body = frame_to_body(msg, h)
+        k2, data = frame_json(msg, h)
+        assert k2 == key and data == json.dumps(body).encode(), (msg, data)
+        assert json.loads(data) == body
+
+    check()

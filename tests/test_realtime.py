@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -81,6 +82,30 @@ def test_realtime_run_completes_with_timing(rt_run):
     assert s["step_time_p50_s"] < 1e-3
     assert s["actuations_applied"] > 0.8 * n
     assert not s["diverged"] and s["tail_rms_e1"] < 0.5
+
+
+@pytest.mark.parametrize("role, prio", [("controller", 50), ("plant", 49)])
+def test_sched_fifo_and_affinity_where_permitted(role, prio):
+    """run.sched_fifo puts the loop thread at SCHED_FIFO (or warns); affinity pins the controller."""
+    code = ("import dataclasses, os; from dstr.config import load_config; from dstr.processes import _realtime_hygiene;"
+            "c = load_config('configs/default.toml');"
+            "c = dataclasses.replace(c, run=dataclasses.replace(c.run, sched_fifo=True, cpu_affinity=(0,)));"
+            f"_realtime_hygiene(c, {role!r});"
+            "print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, sorted(os.sched_getaffinity(0)))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    policy, got_prio, cpus = p.stdout.split(" ", 2)
+    if "SCHED_FIFO not permitted" in p.stderr:
+        assert int(policy) == os.SCHED_OTHER, p.stdout
+    else:
+        assert (int(policy), int(got_prio)) == (os.SCHED_FIFO, prio), (p.stdout, p.stderr)
+        throttle = int(open("/proc/sys/kernel/sched_rt_runtime_us").read())
+        # the default spin_s (1 ms) >= h busy-waits: at SCHED_FIFO the RT throttle would stall it
+        assert (role == "controller" and throttle >= 0) == ("RT throttle" in p.stderr), p.stderr
+    if role == "controller":
+        assert cpus.strip() == "[0]", cpus
+    else:
+        assert cpus.strip() != "[0]" or os.cpu_count() == 1, "the plant must not take the controller's pinning"
 
 
 def test_realtime_timing_is_in_the_log(rt_run):
