@@ -77,6 +77,17 @@ def hot_step_times(n: int = 200_000) -> dict:
     return out
 
 
+def host_steal_s() -> float | None:
+    """Time the hypervisor ran something else on this VM's virtual CPUs, summed over CPUs
+    (``steal`` in /proc/stat) [s]; None where unknown."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -99,8 +110,11 @@ def main(argv=None) -> int:
                 cpu_affinity=() if args.cpu is None else (args.cpu,),
                 spin_s=cfg.run.spin_s if args.spin is None else args.spin,
                 phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase))
+            steal0 = host_steal_s()
             o = run(cfg, record=True)
+            steal1 = host_steal_s()
             s = realtime_summary(cfg, o.plant, o.controller)
+            s["host_steal_s"] = None if steal0 is None else steal1 - steal0
             s["status"] = o.status
             s["messages"] = o.messages
             rows[tr] = s
@@ -109,12 +123,13 @@ def main(argv=None) -> int:
         return 0
     us = lambda v: "n/a" if v is None else f"{v * 1e6:.1f}"
     print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'skipped':>7} {'late p50':>9} {'late p99':>9} "
-          f"{'late max':>9} {'lat p50':>8} {'lat p99':>8} {'step p50':>8} {'step p99':>8}   (us)")
+          f"{'late max':>9} {'lat p50':>8} {'lat p99':>8} {'step p50':>8} {'step p99':>8}   (us)  host steal")
     for tr, s in rows.items():
         print(f"{tr:<8} {s['status']:<9} {s.get('cycles', 0):>6} {s.get('overruns', 0):>8} {s.get('skipped_cycles', 0):>7} "
               f"{us(s.get('wake_late_p50_s')):>9} {us(s.get('wake_late_p99_s')):>9} {us(s.get('wake_late_max_s')):>9} "
               f"{us(s.get('latency_p50_s')):>8} {us(s.get('latency_p99_s')):>8} {us(s.get('step_time_p50_s')):>8} "
-              f"{us(s.get('step_time_p99_s')):>8}")
+              f"{us(s.get('step_time_p99_s')):>8}        "
+              f"{'n/a' if s.get('host_steal_s') is None else '%.2f s' % s['host_steal_s']}")
     print()
     print(f"hot in cache, per call: kernel_step {hot['kernel_step_hot_s'] * 1e6:.2f} us, whole cycle (decode, "
           f"step, encode) {hot['rt_cycle_hot_s'] * 1e6:.2f} us")

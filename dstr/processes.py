@@ -79,14 +79,16 @@ def _timer_slack(ns: int = 1) -> None:
         pass
 
 
-#: SCHED_FIFO priorities with ``run.sched_fifo``: the controller's loop above the plant
-#: simulator's (both below the kernel's own threads at 99 and the RT throttle's reserve).
-FIFO_PRIORITY = {"controller": 50, "plant": 49}
+#: SCHED_FIFO priority of the controller's loop thread with ``run.sched_fifo`` (below the
+#: kernel's own threads at 99). The plant simulator stays SCHED_OTHER: it stands in for
+#: physics, and at FIFO it starved its own bus thread here (measured: latency p50 2.1 ms
+#: and a lost peer, against 0.9 ms at SCHED_OTHER).
+FIFO_PRIORITY = {"controller": 50}
 
 
 def _realtime_hygiene(cfg, role: str) -> None:
-    """CPU affinity (controller) and SCHED_FIFO (controller and plant simulator) from config,
-    for the loop's thread, where permitted; warn and go on where not."""
+    """CPU affinity and SCHED_FIFO from config for the controller's loop thread, where
+    permitted; warn and go on where not."""
     import os
 
     if role == "controller" and cfg.run.cpu_affinity:

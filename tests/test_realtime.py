@@ -84,9 +84,10 @@ def test_realtime_run_completes_with_timing(rt_run):
     assert not s["diverged"] and s["tail_rms_e1"] < 0.5
 
 
-@pytest.mark.parametrize("role, prio", [("controller", 50), ("plant", 49)])
+@pytest.mark.parametrize("role, prio", [("controller", 50), ("plant", None)])
 def test_sched_fifo_and_affinity_where_permitted(role, prio):
-    """run.sched_fifo puts the loop thread at SCHED_FIFO (or warns); affinity pins the controller."""
+    """run.sched_fifo puts the controller's loop thread at SCHED_FIFO (or warns); affinity pins
+    it; the plant simulator keeps SCHED_OTHER and no pinning."""
     code = ("import dataclasses, os; from dstr.config import load_config; from dstr.processes import _realtime_hygiene;"
             "c = load_config('configs/default.toml');"
             "c = dataclasses.replace(c, run=dataclasses.replace(c.run, sched_fifo=True, cpu_affinity=(0,)));"
@@ -95,7 +96,7 @@ def test_sched_fifo_and_affinity_where_permitted(role, prio):
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     policy, got_prio, cpus = p.stdout.split(" ", 2)
-    if "SCHED_FIFO not permitted" in p.stderr:
+    if "SCHED_FIFO not permitted" in p.stderr or prio is None:
         assert int(policy) == os.SCHED_OTHER, p.stdout
     else:
         assert (int(policy), int(got_prio)) == (os.SCHED_FIFO, prio), (p.stdout, p.stderr)
