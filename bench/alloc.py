@@ -95,8 +95,6 @@ def per_step(probe: list[str], n1: int, n2: int, timeout: float = 900.0) -> dict
 
 def _probe_loop(cycles: int) -> dict:
     """The real-time controller loop over the in-process transport."""
-    import numpy as np
-
     from bus.codec import MEASUREMENT_STRUCT, pack_measurement_into
     from bus.settings import InprocSettings
     from bus.transport import Channel, open_transport

@@ -74,7 +74,40 @@ def hot_step_times(n: int = 200_000) -> dict:
                     kf += 1.0
             best = min(best, (time.perf_counter() - t0) / n)
         out[name + "_hot_s"] = best
+    # the distribution, one call at a time (each sample includes one perf_counter_ns pair, ~0.1 us)
+    clock = time.perf_counter_ns
+    per = np.empty(n // 4)
+    c, st = k.coef, k.state
+    for i in range(per.size):
+        t0 = clock()
+        kernel_step(c, st, 0.1, 0.2, 0.3)
+        per[i] = clock() - t0
+    out["kernel_step_p50_s"] = float(np.median(per)) * 1e-9
+    out["kernel_step_p99_s"] = float(np.percentile(per, 99)) * 1e-9
+    t0 = clock()
+    t1 = clock()
+    out["clock_pair_s"] = (t1 - t0) * 1e-9
     return out
+
+
+def sleep_overshoot(n: int = 10_000, h: float = 1e-3, sleep_for: float = 8e-4) -> dict:
+    """How late ``time.sleep`` wakes at 1 kHz on this host (s): the reason ``run.spin_s``
+    defaults to a whole period. Sleeps ``sleep_for`` at the start of each of ``n`` periods."""
+    import numpy as np
+
+    mono, sleep = time.monotonic, time.sleep
+    over = np.empty(n)
+    t0 = mono() + 0.01
+    k = 0
+    while k < n:
+        start = t0 + k * h
+        while mono() < start:
+            pass
+        sleep(sleep_for)
+        over[k] = mono() - start - sleep_for
+        k += 1
+    return {"sleep_overshoot_p50_s": float(np.median(over)), "sleep_overshoot_p99_s": float(np.percentile(over, 99)),
+            "sleep_overshoot_max_s": float(over.max()), "sleeps": n}
 
 
 def host_steal_s() -> float | None:
@@ -101,6 +134,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rows = {}
     hot = hot_step_times()
+    hot.update(sleep_overshoot())
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
@@ -133,6 +167,11 @@ def main(argv=None) -> int:
     print()
     print(f"hot in cache, per call: kernel_step {hot['kernel_step_hot_s'] * 1e6:.2f} us, whole cycle (decode, "
           f"step, encode) {hot['rt_cycle_hot_s'] * 1e6:.2f} us")
+    print(f"kernel_step timed one call at a time: p50 {hot['kernel_step_p50_s'] * 1e6:.2f} us, "
+          f"p99 {hot['kernel_step_p99_s'] * 1e6:.2f} us (with the clock reads)")
+    print(f"time.sleep at 1 kHz wakes late by p50 {hot['sleep_overshoot_p50_s'] * 1e6:.1f} us, p99 "
+          f"{hot['sleep_overshoot_p99_s'] * 1e6:.1f} us, max {hot['sleep_overshoot_max_s'] * 1e6:.1f} us "
+          f"({hot['sleeps']} sleeps)")
     for tr, s in rows.items():
         ref = s.get("lockstep_at_measured_latency")
         if "tail_rms_e1" in s:

@@ -49,6 +49,8 @@ from bus.transport import Channel, Received, Transport, channel_index
 __all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
 
 _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
+#: ``congestion_control/block/wait_before_close`` [µs]
+BLOCK_CLOSE_US = 1_000_000
 _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
 
 
@@ -112,6 +114,9 @@ def zenoh_config(settings: ZenohSettings) -> "zenoh.Config":
         ("connect/endpoints", json.dumps(list(settings.connect))),
         ("scouting/multicast/enabled", json.dumps(settings.multicast_scouting)),
         ("scouting/gossip/enabled", json.dumps(settings.gossip_scouting)),
+        # A peer whose queue stays full this long (a frozen recorder) loses its link instead
+        # of stalling every publisher for zenoh's default 5 s: below the loop's 2 s timeout.
+        ("transport/link/tx/queue/congestion_control/block/wait_before_close", json.dumps(BLOCK_CLOSE_US)),
     ]
     for path, value in entries:
         try:

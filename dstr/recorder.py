@@ -124,10 +124,17 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
             last_rx = None
             last_flush = time.monotonic()
             draining_until = None
+            drain_cap = 0.0
+            stop_ns = 0
             while True:
                 now = time.monotonic()
                 if stop["flag"] and draining_until is None:
-                    draining_until = now + 0.2  # take what is still in flight, then close
+                    # take every frame sent before the stop, in flight or queued (a recorder that
+                    # fell behind has a backlog): close at the first frame sent after it, once the
+                    # bus has been quiet for DRAIN_QUIET_S, or at the latest after DRAIN_MAX_S
+                    draining_until = now + DRAIN_QUIET_S
+                    drain_cap = now + DRAIN_MAX_S
+                    stop_ns = time.time_ns()  # the senders' clock: send_ns is time.time_ns() too
                     # should closing ever hang, say where (stderr goes into the launcher's report)
                     faulthandler.dump_traceback_later(8.0, exit=False)
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
@@ -146,6 +153,8 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 rx = tr.recv(0.02)
                 if rx is not None:
                     last_rx = time.monotonic()
+                    if draining_until is not None:
+                        draining_until = min(last_rx + DRAIN_QUIET_S, drain_cap)
                     try:
                         msg = decode(rx.data, tag)
                     except CodecError as exc:
@@ -155,6 +164,8 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                             reject(rx, "wrong_channel")
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
+                        elif draining_until is not None and msg.send_ns > stop_ns:
+                            draining_until = drain_cap = now  # the backlog is taken: stop here
                         else:
                             key, body = frame_json(msg, h)
                             w.write_json(key, body, rx.recv_ns, msg.send_ns, msg.seq)
@@ -181,6 +192,11 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
     faulthandler.cancel_dump_traceback_later()
     return 0
 
+
+#: On a stop request the recorder keeps reading until the bus has been quiet this long [s] ...
+DRAIN_QUIET_S = 0.2
+#: ... but no longer than this [s] (the launcher's patience is 30 s).
+DRAIN_MAX_S = 20.0
 
 #: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
 #: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it

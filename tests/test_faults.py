@@ -29,7 +29,6 @@ import os
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -45,7 +44,7 @@ from bus import codec
 from bus.ports import unixsock_endpoint
 from bus.settings import CanSettings, ZenohSettings
 from bus.transport import Channel, open_transport
-from dstr.config import load_config, with_overrides
+from dstr.config import with_overrides
 from dstr.launcher import run, summary_text
 from dstr.mcaplog import read_log
 from dstr.sampled import run_single

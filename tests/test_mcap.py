@@ -202,3 +202,41 @@ def test_recorder_json_is_exactly_json_dumps_of_the_frame():
         assert json.loads(data) == body
 
     check()
+
+
+@pytest.mark.parametrize("transport", BUS)
+def test_a_recorder_that_fell_behind_still_logs_every_sample(seed_cfg, tmp_path, transport):
+    """The recorder is frozen (SIGSTOP) until the loop has ended and the launcher asked it to
+    finalise. The loop runs on regardless. Over CAN the kernel buffers the frames and the woken
+    recorder drains that backlog (every frame sent before the stop) before closing: nothing is
+    lost. Over Zenoh the frozen peer's link is closed after 1 s of full queue (BLOCK's
+    ``wait_before_close``) so that it cannot stall the loop: the log is a gap-free prefix."""
+    cfg = with_overrides(seed_cfg, transport=transport, duration=4.0)
+    log = tmp_path / "behind.mcap"
+    box = {}
+
+    def hook(role, proc):
+        box[role] = proc
+        if role == "plant":
+            def freeze():
+                end = time.monotonic() + 120
+                while time.monotonic() < end and (not log.exists() or log.stat().st_size < 50_000):
+                    time.sleep(0.005)
+                box["record"].send_signal(signal.SIGSTOP)
+                box["stopped"] = True
+                while time.monotonic() < end and proc.poll() is None:  # the loop runs on without it
+                    time.sleep(0.01)
+                time.sleep(0.5)  # the launcher's SIGINT is pending by now
+                box["record"].send_signal(signal.SIGCONT)
+            threading.Thread(target=freeze, daemon=True).start()
+
+    o = run(cfg, record=True, log=str(log), on_spawn=hook)
+    assert box.get("stopped"), "the recorder was not frozen"
+    assert o.status == "complete" and o.exits["record"] == 0, (o.status, o.exits, o.messages)
+    L = read_log(log)
+    assert L.complete and not L.error
+    for key in ("meas", "act", "tele"):
+        seqs = sorted({m["seq"] for m in L.messages[key]})  # the first measurement is repeated until answered
+        assert seqs == list(range(len(seqs))), (key, "not a gap-free prefix")
+        if transport == "can":
+            assert len(seqs) >= o.steps, (key, len(seqs), o.steps)

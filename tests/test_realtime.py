@@ -162,10 +162,12 @@ def test_realtime_plant_loss_detected_within_periods(seed_cfg):
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed")
 def test_allocation_bench_small_counts():
     """bench/alloc.py under DHAT: zero heap allocations per step in our controller loop."""
-    p = subprocess.run([sys.executable, "bench/alloc.py", "--json", "--n1", "100", "--n2", "500", "--transports", ""],
+    p = subprocess.run([sys.executable, "bench/alloc.py", "--json", "--n1", "200", "--n2", "1200", "--transports", ""],
                        cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert p.returncode == 0, p.stderr[-2000:]
     out = json.loads(p.stdout)
     assert out["loop"]["steps_n2"] > out["loop"]["steps_n1"]
-    # goal 0; measured 14.9 (README, "Allocation proof"): a regression past 20 fails
-    assert out["allocs_per_step"] is not None and out["allocs_per_step"] <= 20, out
+    # goal 0, measured -0.06 with 2,000/12,000 steps (README, "Allocation proof"); the two runs'
+    # start-up differs by a few hundred blocks, so over 1,000 extra steps 0 reads as |x| < 1,
+    # while one allocation per step would read as >= 1
+    assert out["allocs_per_step"] is not None and abs(out["allocs_per_step"]) < 1.0, out
