@@ -51,6 +51,8 @@ __all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
 _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
 #: ``congestion_control/block/wait_before_close`` [µs]
 BLOCK_CLOSE_US = 1_000_000
+#: ``queue/size/data`` [batches of up to 64 KiB]
+TX_QUEUE_BATCHES = 16
 _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
 
 
@@ -117,6 +119,9 @@ def zenoh_config(settings: ZenohSettings) -> "zenoh.Config":
         # A peer whose queue stays full this long (a frozen recorder) loses its link instead
         # of stalling every publisher for zenoh's default 5 s: below the loop's 2 s timeout.
         ("transport/link/tx/queue/congestion_control/block/wait_before_close", json.dumps(BLOCK_CLOSE_US)),
+        # ... and has room to fall behind first: 16 batches (zenoh's maximum; default 2) of the
+        # data priority, about 1 MiB or ~13,000 frames per link, 2-3 s of lockstep traffic
+        ("transport/link/tx/queue/size/data", json.dumps(TX_QUEUE_BATCHES)),
     ]
     for path, value in entries:
         try:

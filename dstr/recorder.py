@@ -164,8 +164,11 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                             reject(rx, "wrong_channel")
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
-                        elif draining_until is not None and msg.send_ns > stop_ns:
-                            draining_until = drain_cap = now  # the backlog is taken: stop here
+                        elif draining_until is not None and msg.send_ns > stop_ns and not isinstance(msg, End):
+                            # sent after the stop: the backlog is taken. Not recorded; close soon,
+                            # but take the ENDs a Ctrl-C to the whole group makes the loop send
+                            drain_cap = min(drain_cap, now + DRAIN_QUIET_S)
+                            draining_until = min(draining_until, drain_cap)
                         else:
                             key, body = frame_json(msg, h)
                             w.write_json(key, body, rx.recv_ns, msg.send_ns, msg.seq)
