@@ -75,13 +75,14 @@ def test_realtime_run_completes_with_timing(rt_run):
     for f in FIELDS:
         assert f in s and s[f] is not None, f
     n = int(round(cfg.simulation.duration / cfg.simulation.h)) + 1
-    assert s["cycles"] + s["skipped_cycles"] <= n
-    assert s["cycles"] > 0.8 * n, s["cycles"]
-    assert s["gc_collections_in_loop"] == 0
-    assert 0 < s["latency_p50_s"] < 0.05, s["latency_p50_s"]
-    assert s["step_time_p50_s"] < 1e-3
-    assert s["actuations_applied"] > 0.8 * n
-    assert not s["diverged"] and s["tail_rms_e1"] < 0.5
+    info = {k: v for k, v in s.items() if not isinstance(v, (list, dict))}
+    assert s["cycles"] + s["skipped_cycles"] <= n, info
+    assert s["cycles"] > 0.8 * n, info
+    assert s["gc_collections_in_loop"] == 0, info
+    assert 0 < s["latency_p50_s"] < 0.05, info
+    assert s["step_time_p50_s"] < 1e-3, info
+    assert s["actuations_applied"] > 0.8 * n, info
+    assert not s["diverged"] and s["tail_rms_e1"] < 0.5, info
 
 
 @pytest.mark.parametrize("role, prio", [("controller", 50), ("plant", None)])
