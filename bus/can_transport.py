@@ -37,7 +37,7 @@ import can
 from bus.canids import ACTUATION_ID, END_ID, MEASUREMENT_ID, TELEMETRY_ID
 from bus.errors import TransportConfigError, TransportError
 from bus.settings import CanSettings
-from bus.transport import Channel, Received, Transport
+from bus.transport import Channel, Received, Transport, channel_index
 
 __all__ = ["CanTransport", "CAN_ID_BY_CHANNEL", "CHANNEL_BY_CAN_ID", "bus_kwargs"]
 
@@ -50,6 +50,8 @@ CAN_ID_BY_CHANNEL: dict[Channel, int] = {
 }
 #: CAN id -> channel.
 CHANNEL_BY_CAN_ID: dict[int, Channel] = {v: k for k, v in CAN_ID_BY_CHANNEL.items()}
+# The send path's lookup: by channel_index, as in the other transports (hashing a member allocates).
+_CAN_ID_BY_INDEX = tuple(CAN_ID_BY_CHANNEL[c] for c in Channel)
 
 # Bound on one blocking send [s]; a local socket send never needs more.
 _SEND_TIMEOUT_S = 1.0
@@ -148,7 +150,7 @@ class CanTransport(Transport):
 
     def _send(self, channel: Channel, data) -> None:
         msg = can.Message(
-            arbitration_id=CAN_ID_BY_CHANNEL[channel], data=bytes(data),
+            arbitration_id=_CAN_ID_BY_INDEX[channel_index(channel)], data=bytes(data),
             is_fd=True, bitrate_switch=True, is_extended_id=False,
         )
         try:
