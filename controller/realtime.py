@@ -34,7 +34,7 @@ from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
 
 __all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
-           "spin_until", "LOG_COLUMNS"]
+           "spin_until", "FrozenGC", "LOG_COLUMNS"]
 
 _VERSION = 1
 _KIND_MEAS = 1
@@ -75,23 +75,14 @@ _F_SIZE = 160
 
 
 @intrinsic
-def _f64_ptr(typingctx, addr):
-    """An integer address as a float64 pointer (for carray views of loop buffers)."""
-    sig = types.CPointer(types.float64)(types.intp)
+def _ptr(typingctx, addr, dtype):
+    """An integer address as a pointer to ``dtype`` (a number class such as ``np.float64``),
+    for carray views of the loop's buffers."""
+    elt = dtype.instance_type
+    sig = types.CPointer(elt)(types.intp, dtype)
 
     def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
-
-    return sig, codegen
-
-
-@intrinsic
-def _u8_ptr(typingctx, addr):
-    """An integer address as a uint8 pointer."""
-    sig = types.CPointer(types.uint8)(types.intp)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.uint8)))
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(elt)))
 
     return sig, codegen
 
@@ -126,6 +117,30 @@ def spin_until(deadline_s):
     return now
 
 
+class FrozenGC:
+    """Loop hygiene as a context manager: one collection, then the collector frozen and
+    disabled inside; ``collections`` counts those that still happened inside (0 expected)."""
+
+    __slots__ = ("collections", "_before")
+
+    def __enter__(self) -> "FrozenGC":
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self._before = _gc_collections()
+        self.collections = 0
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.collections = _gc_collections() - self._before
+        gc.enable()
+        gc.unfreeze()
+
+
+def _gc_collections() -> int:
+    return sum(s["collections"] for s in gc.get_stats())
+
+
 def address_of(buf) -> int:
     """Address of a bytearray's or a C-contiguous float64 array's first byte (kept alive by the caller)."""
     if isinstance(buf, bytearray):
@@ -144,12 +159,12 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
     MemInfo per array for arrays numba did not allocate; with addresses
     (int objects made once) and bytearray frames the call allocates nothing.
     """
-    ws = carray(_f64_ptr(ws_addr), (ws_n,))
-    st = carray(_f64_ptr(st_addr), (5,))
-    frames_m = carray(_u8_ptr(m_addr), (48,))
-    frames_a = carray(_u8_ptr(a_addr), (48,))
-    frames_t = carray(_u8_ptr(t_addr), (64,))
-    LOG = carray(_f64_ptr(log_addr), (log_rows, 14))
+    ws = carray(_ptr(ws_addr, np.float64), (ws_n,))
+    st = carray(_ptr(st_addr, np.float64), (5,))
+    frames_m = carray(_ptr(m_addr, np.uint8), (48,))
+    frames_a = carray(_ptr(a_addr, np.uint8), (48,))
+    frames_t = carray(_ptr(t_addr, np.uint8), (64,))
+    LOG = carray(_ptr(log_addr, np.float64), (log_rows, 14))
     return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_step_s)
 
 
@@ -421,74 +436,70 @@ class RealtimeController:
         mono, wall, perf, sleep = time.monotonic, time.time, time.perf_counter, time.sleep
         status, message = "complete", ""
         m_len = 48  # the first measurement is in the buffer already
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        gc_before = sum(s["collections"] for s in gc.get_stats())
-        t0 = mono() + self.phase * h
-        start_wall = wall()
-        kf = 0.0
-        silent = 0.0
-        prev_step = 0.0
-        overruns = 0.0
-        skipped = 0.0
-        try:
-            while kf < n_f:
-                if self._stop:
-                    status, message = "interrupted", "controller stopped by signal"
-                    break
-                deadline = t0 + kf * h
-                now = mono()
-                if deadline - now > spin:
-                    sleep(deadline - now - spin)
-                woke = spin_until(deadline)
-                late = woke - deadline
-                if late > late_limit:
-                    overruns += 1.0  # Python floats: a numpy scalar read would allocate
-                    if late >= h:
-                        # missed whole periods: skip to the current one, do not bunch
-                        missed = late // h
-                        skipped += missed
-                        kf += missed
-                        if kf >= n_f:
+        with FrozenGC() as frozen:
+            t0 = mono() + self.phase * h
+            start_wall = wall()
+            kf = 0.0
+            silent = 0.0
+            prev_step = 0.0
+            overruns = 0.0
+            skipped = 0.0
+            try:
+                while kf < n_f:
+                    if self._stop:
+                        status, message = "interrupted", "controller stopped by signal"
+                        break
+                    deadline = t0 + kf * h
+                    now = mono()
+                    if deadline - now > spin:
+                        sleep(deadline - now - spin)
+                    woke = spin_until(deadline)
+                    late = woke - deadline
+                    if late > late_limit:
+                        overruns += 1.0  # Python floats: a numpy scalar read would allocate
+                        if late >= h:
+                            # missed whole periods: skip to the current one, do not bunch
+                            missed = late // h
+                            skipped += missed
+                            kf += missed
+                            if kf >= n_f:
+                                break
+                            deadline = t0 + kf * h
+                            late = woke - deadline
+                    got = poll(ch_m, m_buf)
+                    if got:
+                        m_len = got
+                        silent = 0.0
+                    else:
+                        silent += 1.0
+                        if poll(ch_e, end_buf) == 24:
+                            # the plant finished (or aborted) before our last cycle
+                            if end_buf[16] != 0:
+                                status, message = "plant_aborted", "controller: the plant simulator aborted the run"
                             break
-                        deadline = t0 + kf * h
-                        late = woke - deadline
-                got = poll(ch_m, m_buf)
-                if got:
-                    m_len = got
-                    silent = 0.0
-                else:
-                    silent += 1.0
-                    if poll(ch_e, end_buf) == 24:
-                        # the plant finished (or aborted) before our last cycle
-                        if end_buf[16] != 0:
-                            status, message = "plant_aborted", "controller: the plant simulator aborted the run"
-                        break
-                    if silent > lost_after:
-                        status = "peer_lost"
-                        message = (f"controller: lost the plant simulator: no measurement for "
-                                   f"{self.timeout_periods} periods ({self.timeout_periods * h * 1e3:g} ms); "
-                                   "output set to u = 0")
-                        self._safe_state(kf)
-                        break
-                ts = perf()
-                code = rt_cycle_at(ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n, m_len, kf, wall(), late, prev_step)
-                prev_step = perf() - ts
-                if code == CYCLE_OK or code == CYCLE_DIVERGED:
-                    send(ch_a, a_buf)
-                    send(ch_t, t_buf)
-                    if code == CYCLE_DIVERGED:
-                        status = "diverged"
-                        message = "controller: gains passed limits.theta_bound or became non-finite; output set to u = 0"
-                        break
-                kf += 1.0
-        finally:
-            mem[1] = overruns
-            mem[2] = skipped
-            gc_after = sum(s["collections"] for s in gc.get_stats())
-            gc.enable()
-            gc.unfreeze()
+                        if silent > lost_after:
+                            status = "peer_lost"
+                            message = (f"controller: lost the plant simulator: no measurement for "
+                                       f"{self.timeout_periods} periods ({self.timeout_periods * h * 1e3:g} ms); "
+                                       "output set to u = 0")
+                            self._safe_state(kf)
+                            break
+                    ts = perf()
+                    code = rt_cycle_at(ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n, m_len, kf, wall(), late,
+                                       prev_step)
+                    prev_step = perf() - ts
+                    if code == CYCLE_OK or code == CYCLE_DIVERGED:
+                        send(ch_a, a_buf)
+                        send(ch_t, t_buf)
+                        if code == CYCLE_DIVERGED:
+                            status = "diverged"
+                            message = ("controller: gains passed limits.theta_bound or became non-finite; "
+                                       "output set to u = 0")
+                            break
+                    kf += 1.0
+            finally:
+                mem[1] = overruns
+                mem[2] = skipped
         if kf >= 1.0 and kf <= n_f:
             LOG[int(kf) - 1, 12] = prev_step
-        return RealtimeResult(status, message, LOG, mem, gc_after - gc_before, wall() - start_wall)
+        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall)

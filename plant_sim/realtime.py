@@ -15,7 +15,6 @@ is frozen and disabled for the loop, as in the controller.
 
 from __future__ import annotations
 
-import gc
 import time
 from collections import deque
 
@@ -24,6 +23,7 @@ import numpy as np
 from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, decode, pack_end_into, pack_measurement_into
 from bus.errors import CodecError
 from bus.transport import Channel
+from controller.realtime import FrozenGC
 from controller.zoh import zoh
 from plant_sim.plant import Plant
 
@@ -133,14 +133,8 @@ class RealtimePlant:
         # A collection of the interpreter's heap (numpy, scipy, zenoh) stops this process for
         # tens of ms: longer than the controller's loss window. The loop's garbage is acyclic
         # (tuples of floats), so reference counting frees it and the collector can wait.
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        try:
+        with FrozenGC():
             return self._run()
-        finally:
-            gc.enable()
-            gc.unfreeze()
 
     def _run(self) -> RealtimePlantResult:
         h, N = self.h, self.N
