@@ -68,15 +68,25 @@ def load_result(path: str | Path) -> dict:
     return out
 
 
-def _timer_slack(ns: int = 1) -> None:
-    """Ask for precise timed waits (Linux PR_SET_TIMERSLACK; SCHED_OTHER's default is 50 µs,
-    by which every sleep and every timed bus wait may overshoot). Best effort, no privilege."""
+_PR_SET_PDEATHSIG = 1
+_PR_SET_TIMERSLACK = 29
+
+
+def _prctl(option: int, arg: int) -> bool:
+    """Linux prctl(option, arg), best effort; False where the system has no prctl."""
     import ctypes
 
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(29, ctypes.c_ulong(ns), 0, 0, 0)  # PR_SET_TIMERSLACK = 29
+        ctypes.CDLL(None, use_errno=True).prctl(option, ctypes.c_ulong(arg), 0, 0, 0)
     except (OSError, AttributeError):
-        pass
+        return False
+    return True
+
+
+def _timer_slack(ns: int = 1) -> None:
+    """Ask for precise timed waits (Linux PR_SET_TIMERSLACK; SCHED_OTHER's default is 50 µs,
+    by which every sleep and every timed bus wait may overshoot)."""
+    _prctl(_PR_SET_TIMERSLACK, ns)
 
 
 #: SCHED_FIFO priority of the controller's loop thread with ``run.sched_fifo`` (below the
@@ -196,14 +206,10 @@ def subscriptions(role: str, mode: str = "lockstep") -> frozenset:
 def _die_with_parent() -> None:
     """SIGTERM this child when the launcher dies (even by SIGKILL): it stops cleanly, the
     recorder finalises its log. Linux prctl(PR_SET_PDEATHSIG); best effort elsewhere."""
-    import ctypes
     import os
 
     parent = os.getppid()
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
+    if not _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM)):
         return
     if os.getppid() != parent:  # the launcher died before the prctl took effect
         os.kill(os.getpid(), signal.SIGTERM)
