@@ -31,13 +31,12 @@ from bus.transport import Channel, open_transport
 from dstr.config import Config, config_to_dict
 from dstr.mcaplog import LogWriter, versions
 
-__all__ = ["run_recorder", "frame_to_body", "frame_json"]
+__all__ = ["run_recorder", "frame_json"]
 
-_CH_KEY = {Channel.MEAS: "meas", Channel.ACT: "act", Channel.TELE: "tele", Channel.END: "end"}
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
 
-# The same JSON as ``json.dumps(frame_to_body(msg, h)[1])``, formatted in one step: %r of a
+# The JSON of ``json.dumps`` on the body dict (fields in the schemas' order), formatted in one step: %r of a
 # float is its shortest round-trip repr, which is what json writes (the decoder has already
 # refused non-finite values), and the recorder's cost per message is what logging costs.
 _FMT_MEAS = '{"seq": %d, "t": %r, "x1": %r, "x2": %r, "u_applied": %r, "send_ns": %d}'
@@ -48,7 +47,7 @@ _FMT_END = '{"seq": %d, "status": %d, "send_ns": %d}'
 
 
 def frame_json(msg, h: float) -> tuple[str, bytes]:
-    """The channel key and UTF-8 JSON of a decoded frame (equal to ``frame_to_body``'s, dumped)."""
+    """The channel key and UTF-8 JSON body of a decoded frame (telemetry's ``t`` is seq * h)."""
     t = type(msg)
     if t is Measurement:
         return "meas", (_FMT_MEAS % (msg.seq, msg.t, msg.x1, msg.x2, msg.u_applied, msg.send_ns)).encode()
@@ -60,22 +59,6 @@ def frame_json(msg, h: float) -> tuple[str, bytes]:
     if t is End:
         return "end", (_FMT_END % (msg.seq, msg.status, msg.send_ns)).encode()
     raise TypeError(t)
-
-
-def frame_to_body(msg, h: float) -> tuple[str, dict]:
-    """The channel key and JSON body of a decoded frame."""
-    if isinstance(msg, Measurement):
-        return "meas", {"seq": msg.seq, "t": msg.t, "x1": msg.x1, "x2": msg.x2, "u_applied": msg.u_applied,
-                        "send_ns": msg.send_ns}
-    if isinstance(msg, Actuation):
-        return "act", {"seq": msg.seq, "t": msg.t, "u": msg.u, "meas_recv_ns": msg.meas_recv_ns,
-                       "step_ns": msg.step_ns, "send_ns": msg.send_ns}
-    if isinstance(msg, Telemetry):
-        return "tele", {"seq": msg.seq, "t": msg.seq * h, "r": msg.r, "xm1": msg.xm1, "xm2": msg.xm2,
-                        "theta1": msg.th1, "theta2": msg.th2, "theta_r": msg.thr, "send_ns": msg.send_ns}
-    if isinstance(msg, End):
-        return "end", {"seq": msg.seq, "status": msg.status, "send_ns": msg.send_ns}
-    raise TypeError(type(msg))
 
 
 def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | None,

@@ -182,7 +182,19 @@ def test_recorder_json_is_exactly_json_dumps_of_the_frame():
     from hypothesis import given, settings, strategies as st
 
     from bus.codec import Actuation, End, Measurement, Telemetry
-    from dstr.recorder import frame_json, frame_to_body
+    from dstr.recorder import frame_json
+
+    def frame_to_body(msg, h):  # the oracle: each body as a dict, in the schemas' field order
+        if isinstance(msg, Measurement):
+            return "meas", {"seq": msg.seq, "t": msg.t, "x1": msg.x1, "x2": msg.x2, "u_applied": msg.u_applied,
+                            "send_ns": msg.send_ns}
+        if isinstance(msg, Actuation):
+            return "act", {"seq": msg.seq, "t": msg.t, "u": msg.u, "meas_recv_ns": msg.meas_recv_ns,
+                           "step_ns": msg.step_ns, "send_ns": msg.send_ns}
+        if isinstance(msg, Telemetry):
+            return "tele", {"seq": msg.seq, "t": msg.seq * h, "r": msg.r, "xm1": msg.xm1, "xm2": msg.xm2,
+                            "theta1": msg.th1, "theta2": msg.th2, "theta_r": msg.thr, "send_ns": msg.send_ns}
+        return "end", {"seq": msg.seq, "status": msg.status, "send_ns": msg.send_ns}
 
     fin = st.floats(allow_nan=False, allow_infinity=False)
     i64 = st.integers(min_value=0, max_value=2 ** 63 - 1)
