@@ -27,6 +27,23 @@ def seed_sys(seed_cfg):
     return build_system(seed_cfg)
 
 
+def run_all_at_once(cfgs, timeout: float = 120.0) -> dict:
+    """``dstr.launcher.run`` of every config at the same time (one thread each, no recorder);
+    returns {index: RunOutcome} for the runs that finished within ``timeout`` seconds."""
+    import threading
+
+    from dstr.launcher import run
+
+    outs: dict = {}
+    ths = [threading.Thread(target=lambda i=i: outs.__setitem__(i, run(cfgs[i], record=False)))
+           for i in range(len(cfgs))]
+    for t in ths:
+        t.start()
+    for t in ths:
+        t.join(timeout=timeout)
+    return outs
+
+
 def replace_sim(cfg, **kw):
     """A copy of ``cfg`` with [simulation] fields replaced."""
     return dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, **kw))

@@ -49,7 +49,7 @@ from dstr.launcher import run, summary_text
 from dstr.mcaplog import read_log
 from dstr.sampled import run_single
 from dstr.system import build_system
-from tests.conftest import ROOT
+from tests.conftest import ROOT, run_all_at_once
 
 PEER_TIMEOUT = 0.5
 
@@ -670,13 +670,7 @@ def test_dstr_run_bad_config_as_a_real_command(tmp_path):
 def test_four_concurrent_runs_equal_their_lone_results(seed_cfg, tmp_path):
     cases = [("zenoh", 0.002), ("zenoh", 0.003), ("can", 0.004), ("can", 0.005)]
     cfgs = [_cfg(seed_cfg, tr, tmp_path, duration=2.0, h=h, peer_timeout_s=5.0) for tr, h in cases]
-    outs: dict = {}
-    ths = [threading.Thread(target=lambda i=i: outs.__setitem__(i, run(cfgs[i], record=False)))
-           for i in range(len(cfgs))]
-    for t in ths:
-        t.start()
-    for t in ths:
-        t.join(timeout=120)
+    outs = run_all_at_once(cfgs)
     for i, cfg in enumerate(cfgs):
         o = outs[i]
         assert o.status == "complete", (cases[i], o.status, o.messages)

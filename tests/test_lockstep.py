@@ -7,7 +7,6 @@ bus. Every run also leaves an MCAP log (checked in tests/test_mcap.py).
 
 from __future__ import annotations
 
-import threading
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from dstr.launcher import run
 from dstr.sampled import run_single
 from dstr.system import build_system
 
-from tests.conftest import CASES, TRANSPORTS
+from tests.conftest import CASES, TRANSPORTS, run_all_at_once
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -59,12 +58,7 @@ def test_plant_and_controller_saw_the_same_actuations(lockstep_runs):
 def test_concurrent_runs_do_not_hear_each_other(seed_cfg, transport):
     """Two runs at once on one host, different h: each equals its own in-process result."""
     cfgs = [with_overrides(seed_cfg, transport=transport, duration=3.0, h=h) for h in (0.002, 0.003)]
-    outs: dict = {}
-    ths = [threading.Thread(target=lambda i=i: outs.__setitem__(i, run(cfgs[i], record=False))) for i in range(2)]
-    for t in ths:
-        t.start()
-    for t in ths:
-        t.join(timeout=120)
+    outs = run_all_at_once(cfgs)
     for i, cfg in enumerate(cfgs):
         o = outs[i]
         assert o.status == "complete", (o.status, o.messages)
