@@ -244,6 +244,17 @@ class Transport(abc.ABC):
         if self._state != "open":
             raise TransportClosed(f"poll on a {self._state} {type(self).__name__}")
         got = 0
+        aside = self._aside
+        if aside:
+            # frames an earlier poll of another channel set aside come first, in order
+            for _ in range(len(aside)):
+                rx = aside.popleft()
+                if rx.channel is channel:
+                    got = len(rx.data)
+                    if got == len(buf):
+                        buf[:] = rx.data
+                else:
+                    aside.append(rx)
         while True:
             rx = self._recv(0.0)
             if rx is None:

@@ -112,6 +112,36 @@ def test_send_recv_both_directions(kind, sockdir):
 
 
 @pytest.mark.parametrize("kind", BACKENDS)
+def test_poll_of_one_channel_keeps_the_others_for_the_next_poll(kind, sockdir):
+    """The real-time controller polls MEAS every cycle and END only when MEAS is silent: an END
+    taken (and set aside) by a MEAS poll must reach the END poll, or a plant that finishes first
+    looks lost."""
+    run = _run_id()
+    tag = codec.run_tag_for(run)
+    sa, sb = _pair(kind, sockdir)
+    with open_transport(sa, run, frozenset({Channel.MEAS, Channel.END})) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 1))
+        end = bytearray(codec.END_STRUCT.size)
+        codec.pack_end_into(end, 0, tag, 7, time.time_ns(), 0)
+        b.send(Channel.MEAS, _meas(run, 2))
+        b.send(Channel.END, end)
+        b.send(Channel.MEAS, _meas(run, 3))
+        meas, got_end = bytearray(48), bytearray(len(end))
+        newest = None
+        deadline = time.monotonic() + 5.0
+        while newest != 3 and time.monotonic() < deadline:
+            if a.poll_latest_into(Channel.MEAS, meas) == 48:
+                newest = codec.decode(bytes(meas), tag).seq
+            time.sleep(0.01)
+        assert newest == 3, f"the MEAS poll never saw the newest measurement (last seq {newest})"
+        assert a.poll_latest_into(Channel.END, got_end) == len(end), \
+            "the END frame taken by the MEAS poll was lost to the END poll"
+        assert got_end == end
+        assert a.poll_latest_into(Channel.END, got_end) == 0
+
+
+@pytest.mark.parametrize("kind", BACKENDS)
 def test_recv_timeout_returns_none_in_time(kind, sockdir):
     with open_transport(_pair(kind, sockdir)[0], _run_id(), ALL) as tr:
         t0 = time.monotonic()
