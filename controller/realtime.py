@@ -6,6 +6,15 @@ the actuation and the telemetry, record the timing. Deadlines never drift
 (they are computed from t0, not accumulated); a cycle that starts more than
 ``late_fraction * h`` late counts as an overrun, and cycles whose deadline
 has already passed are skipped, not bunched (the ros2_control policy).
+An overrun whose deadline passed while the loop was already spinning for it
+is the platform's (the CPU was taken from a loop doing nothing but read the
+clock); the others are the loop's own (the previous cycle ran long).
+
+The deadlines sit at a phase after the plant's sample grid k h: the nominal
+``phase_fraction * h``, or, with ``align_phase``, the phase in
+[phase_fraction, 0.9] h that a start-up probe of the CPU's periodic stalls
+(:mod:`controller.clock`) finds quiet. The loop thread stays on the CPU
+it probed.
 
 Loop hygiene: the garbage collector is frozen and disabled for the loop,
 every buffer is allocated by :meth:`RealtimeController.__init__`, counters
@@ -23,13 +32,14 @@ import math
 import time
 
 import ctypes
+import dataclasses
 
 import numpy as np
 from numba import carray, njit, types
-from llvmlite import ir
-from numba.core import cgutils
 from numba.core.extending import intrinsic
 
+from controller.clock import (PROBE_S, PROBE_THRESHOLD_S, PhaseChoice, grid_start, quiet_phase, spin_until,
+                              stall_probe)
 from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
 
@@ -87,36 +97,6 @@ def _ptr(typingctx, addr, dtype):
     return sig, codegen
 
 
-@intrinsic
-def _monotonic_s(typingctx):
-    """CLOCK_MONOTONIC in seconds (the clock of ``time.monotonic``), read in compiled code."""
-    sig = types.float64()
-
-    def codegen(context, builder, signature, args):
-        i32, i64 = ir.IntType(32), ir.IntType(64)
-        ts_t = ir.LiteralStructType([i64, i64])  # struct timespec on 64-bit Linux
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i32, [i32, ts_t.as_pointer()]),
-                                            "clock_gettime")
-        ts = cgutils.alloca_once(builder, ts_t)
-        builder.call(fn, [ir.Constant(i32, 1), ts])  # CLOCK_MONOTONIC = 1
-        dbl = ir.DoubleType()
-        sec = builder.sitofp(builder.load(cgutils.gep_inbounds(builder, ts, 0, 0)), dbl)
-        nsec = builder.sitofp(builder.load(cgutils.gep_inbounds(builder, ts, 0, 1)), dbl)
-        return builder.fadd(sec, builder.fmul(nsec, ir.Constant(dbl, 1e-9)))
-
-    return sig, codegen
-
-
-@njit(cache=True, nogil=True)
-def spin_until(deadline_s):
-    """Busy-wait until ``time.monotonic() >= deadline_s`` with the interpreter lock released
-    (the bus's delivery thread runs meanwhile); returns the time it saw (s). Loop-safe."""
-    now = _monotonic_s()
-    while now < deadline_s:
-        now = _monotonic_s()
-    return now
-
-
 class FrozenGC:
     """Loop hygiene as a context manager: one collection, then the collector frozen and
     disabled inside; ``collections`` counts those that still happened inside (0 expected)."""
@@ -139,6 +119,20 @@ class FrozenGC:
 
 def _gc_collections() -> int:
     return sum(s["collections"] for s in gc.get_stats())
+
+
+def _stay_on_this_cpu() -> None:
+    """Pin the calling thread to the CPU it runs on: the phase of a hypervisor's periodic stalls
+    differs between CPUs, so the loop must stay where it was probed. Best effort."""
+    import os
+
+    try:
+        if len(os.sched_getaffinity(0)) > 1:
+            cpu = ctypes.CDLL(None, use_errno=True).sched_getcpu()
+            if cpu >= 0:
+                os.sched_setaffinity(0, {cpu})
+    except (OSError, AttributeError):
+        pass
 
 
 def address_of(buf) -> int:
@@ -297,9 +291,10 @@ class RealtimeResult:
     """Per-cycle record of a real-time run (rows of cycles that ran; NaN rows were skipped)."""
 
     __slots__ = ("status", "message", "log", "cycles", "overruns", "skipped", "bad_frames", "reused",
-                 "gc_collections", "wall_s")
+                 "gc_collections", "wall_s", "overruns_in_spin", "phase_s", "probe")
 
-    def __init__(self, status, message, log, mem, gc_collections, wall_s):
+    def __init__(self, status, message, log, mem, gc_collections, wall_s, overruns_in_spin=0.0, phase_s=None,
+                 probe: PhaseChoice | None = None):
         self.status = status
         self.message = message
         self.log = log
@@ -310,6 +305,12 @@ class RealtimeResult:
         self.reused = int(mem[5])
         self.gc_collections = gc_collections
         self.wall_s = wall_s
+        #: overruns whose deadline passed while the loop was spinning for it (the platform's)
+        self.overruns_in_spin = int(overruns_in_spin)
+        #: deadline offset after the plant's sample grid k h (s)
+        self.phase_s = phase_s
+        #: the start-up stall probe, as a dict of PhaseChoice's fields (None: not aligned)
+        self.probe = None if probe is None else dataclasses.asdict(probe)
 
 
 class RealtimeController:
@@ -339,11 +340,18 @@ class RealtimeController:
         Sleep until this long before the deadline, then spin (s).
     theta_bound : float
         Divergence bound on the gains.
+    phase : float
+        Deadline offset after the plant's sample grid k h, as a fraction of h (the nominal
+        phase, and the low end of the aligned search).
+    align_phase : bool
+        Probe the CPU's periodic stalls at start-up and put the deadlines at the quietest
+        phase in [phase, 0.9] h (:func:`controller.clock.quiet_phase`).
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport, run_tag: int, n_cycles: int,
                  late_fraction: float = 0.1, timeout_periods: int = 3, startup_timeout_s: float = 30.0,
-                 spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.25) -> None:
+                 spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.25,
+                 align_phase: bool = True) -> None:
         from bus.transport import Channel
 
         self.kernel = kernel
@@ -359,6 +367,8 @@ class RealtimeController:
         self.spin_s = float(spin_s)
         self.thb = float(theta_bound)
         self.phase = float(phase)
+        self.align_phase = bool(align_phase)
+        self.probe_buf = np.zeros((20000, 2))
         # every buffer of the loop, allocated once; frames are bytearrays because the transports
         # copy bytearray to bytearray without allocating (any other source is copied first)
         self.meas_buf = bytearray(48)
@@ -408,6 +418,15 @@ class RealtimeController:
                     address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0)
         spin_until(0.0)
 
+    def _choose_phase(self) -> tuple[float, PhaseChoice | None]:
+        """The deadline offset after the grid k h (s), and the probe behind it."""
+        if not self.align_phase:
+            return self.phase * self.h, None
+        _stay_on_this_cpu()
+        n = stall_probe(PROBE_S, PROBE_THRESHOLD_S, self.probe_buf)
+        choice = quiet_phase(self.probe_buf[:n], PROBE_S, self.h, self.phase, max(self.phase, 0.9), self.phase)
+        return choice.phase_s, choice
+
     def _safe_state(self, kf: float) -> None:
         a = self.act_arr
         rt_stamp_header(a, a.view(np.uint16), a.view(np.uint32), a.view(np.int64), _KIND_ACT, self.tag,
@@ -421,6 +440,7 @@ class RealtimeController:
     def run(self) -> RealtimeResult:
         """Run the loop; returns when all cycles ran, the plant is lost, or a stop was requested."""
         self._warm_up()
+        phase_s, probe = self._choose_phase()
         if not self._wait_first():
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
@@ -437,12 +457,15 @@ class RealtimeController:
         status, message = "complete", ""
         m_len = 48  # the first measurement is in the buffer already
         with FrozenGC() as frozen:
-            t0 = mono() + self.phase * h
+            # the plant samples at k h on CLOCK_MONOTONIC: the first deadline is phase_s after
+            # the next sample instant
+            t0 = grid_start(mono(), h, 0.0) + phase_s
             start_wall = wall()
             kf = 0.0
             silent = 0.0
             prev_step = 0.0
             overruns = 0.0
+            in_spin = 0.0
             skipped = 0.0
             try:
                 while kf < n_f:
@@ -453,10 +476,13 @@ class RealtimeController:
                     now = mono()
                     if deadline - now > spin:
                         sleep(deadline - now - spin)
+                        now = mono()
                     woke = spin_until(deadline)
                     late = woke - deadline
                     if late > late_limit:
                         overruns += 1.0  # Python floats: a numpy scalar read would allocate
+                        if now < deadline:
+                            in_spin += 1.0  # the CPU was taken while the loop only read the clock
                         if late >= h:
                             # missed whole periods: skip to the current one, do not bunch
                             missed = late // h
@@ -502,4 +528,5 @@ class RealtimeController:
                 mem[2] = skipped
         if kf >= 1.0 and kf <= n_f:
             LOG[int(kf) - 1, 12] = prev_step
-        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall)
+        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall, in_spin, phase_s,
+                              probe)

@@ -96,17 +96,49 @@ def _timer_slack(ns: int = 1) -> None:
 FIFO_PRIORITY = {"controller": 50}
 
 
-def _realtime_hygiene(cfg, role: str) -> None:
-    """CPU affinity and SCHED_FIFO from config for the controller's loop thread, where
-    permitted; warn and go on where not."""
+def loop_cpus(cfg, allowed: set[int]) -> set[int]:
+    """The CPUs of the controller's loop thread in real-time mode: ``run.cpu_affinity``, or the
+    highest CPU of ``allowed`` (the CPUs the run may use)."""
+    return set(cfg.run.cpu_affinity) if cfg.run.cpu_affinity else {max(allowed)}
+
+
+def _isolate_loop_cpu(cfg, role: str) -> set[int] | None:
+    """With ``run.isolate_cpu``, every thread of every role except the controller's loop thread
+    runs on the CPUs the loop does not use; returns the loop's CPUs (None: leave it where it is).
+
+    Called before the transport starts its threads, so they inherit it; :func:`_realtime_hygiene`
+    then moves the loop thread onto its CPUs. A spinning loop that shares its CPU is preempted
+    for a scheduler slice (milliseconds) whenever another thread there wakes; this is what
+    ``isolcpus`` does at boot, done per run.
+    """
     import os
 
-    if role == "controller" and cfg.run.cpu_affinity:
+    allowed = os.sched_getaffinity(0)
+    loop = loop_cpus(cfg, allowed)
+    if not cfg.run.isolate_cpu:
+        return loop if cfg.run.cpu_affinity else None
+    others = allowed - loop
+    if not others:
+        if role == "controller":
+            print(f"dstr controller: warning: run.isolate_cpu: no CPU is left for the other threads (allowed "
+                  f"{sorted(allowed)}, loop on {sorted(loop)}); not isolating", file=sys.stderr)
+        return loop if cfg.run.cpu_affinity else None
+    os.sched_setaffinity(0, others)
+    return loop
+
+
+def _realtime_hygiene(cfg, role: str, loop: set[int] | None = None) -> None:
+    """CPU affinity (``loop``, or ``run.cpu_affinity``) and SCHED_FIFO from config for the
+    controller's loop thread, where permitted; warn and go on where not."""
+    import os
+
+    if loop is None and cfg.run.cpu_affinity:
+        loop = set(cfg.run.cpu_affinity)
+    if role == "controller" and loop:
         try:
-            os.sched_setaffinity(0, set(cfg.run.cpu_affinity))
+            os.sched_setaffinity(0, loop)
         except (OSError, ValueError) as exc:
-            print(f"dstr controller: warning: cannot set CPU affinity {list(cfg.run.cpu_affinity)}: {exc}",
-                  file=sys.stderr)
+            print(f"dstr controller: warning: cannot set CPU affinity {sorted(loop)}: {exc}", file=sys.stderr)
     if cfg.run.sched_fifo and role in FIFO_PRIORITY:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY[role]))
@@ -181,7 +213,8 @@ def make_controller_service(cfg, transport, run_id):
                                   n_samples(cfg.simulation.duration, cfg.simulation.h) + 1,
                                   late_fraction=cfg.run.late_fraction, timeout_periods=cfg.run.timeout_periods,
                                   startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound,
-                                  spin_s=cfg.run.spin_s, phase=cfg.run.phase_fraction)
+                                  spin_s=cfg.run.spin_s, phase=cfg.run.phase_fraction,
+                                  align_phase=cfg.run.align_phase)
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                              n_samples(cfg.simulation.duration, cfg.simulation.h),
                              peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
@@ -222,6 +255,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     if plan is None:
         raise SystemExit(f"dstr {role}: --endpoints is required (the launcher provides it)")
     _die_with_parent()
+    loop = _isolate_loop_cpu(cfg, role) if cfg.run.mode == "realtime" else None
     if role == "record":
         from dstr.recorder import run_recorder
 
@@ -232,7 +266,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         _install_stop(service)
         if cfg.run.mode == "realtime":
             _timer_slack()
-            _realtime_hygiene(cfg, role)
+            _realtime_hygiene(cfg, role, loop)
         if args.out:
             Path(str(args.out) + ".ready").write_text("ready")
         result = service.run()

@@ -42,6 +42,9 @@ def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare
     out.update({
         "cycles": int(ctrl["cycles"]),
         "overruns": int(ctrl["overruns"]),
+        "overruns_in_spin": int(ctrl.get("overruns_in_spin", 0)),
+        "phase_s": ctrl.get("phase_s"),
+        "stall_probe": ctrl.get("probe"),
         "skipped_cycles": int(ctrl["skipped"]),
         "reused_measurements": int(ctrl["reused"]),
         "bad_frames": int(ctrl["bad_frames"]),
@@ -105,8 +108,14 @@ def realtime_report(cfg: Config, o, out: dict):
                 lines.append(f"  {role}: {ln}")
         if "cycles" in rt:
             lines += [
-                f"Cycles {rt['cycles']}, overruns {rt['overruns']}, skipped {rt['skipped_cycles']}, "
-                f"GC collections in loop {rt['gc_collections_in_loop']}",
+                f"Cycles {rt['cycles']}, overruns {rt['overruns']} ({rt['overruns_in_spin']} while spinning: "
+                f"the platform's), skipped {rt['skipped_cycles']}, GC collections in loop "
+                f"{rt['gc_collections_in_loop']}",
+                f"Deadline phase {us(rt['phase_s'])} after the plant's samples" + (
+                    "" if not rt["stall_probe"] else
+                    f" (stall probe: {rt['stall_probe']['stalls_per_s']:.0f} stalls/s, "
+                    f"{rt['stall_probe']['hits_per_s']:.1f}/s at this phase vs "
+                    f"{rt['stall_probe']['nominal_hits_per_s']:.1f}/s at the nominal one)"),
                 f"Wake-up lateness p50 {us(rt['wake_late_p50_s'])}, p99 {us(rt['wake_late_p99_s'])}, "
                 f"max {us(rt['wake_late_max_s'])}",
                 f"Sensor-to-actuator latency p50 {us(rt['latency_p50_s'])}, p99 {us(rt['latency_p99_s'])}",

@@ -280,8 +280,9 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
                                    "meas_age_s": float(row[col["meas_age_s"]]),
                                    "step_s": float(row[col["step_s"]]) if np.isfinite(row[col["step_s"]]) else 0.0},
                         t_ns, t_ns, int(k))
-            w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "skipped", "bad_frames",
-                                                             "reused", "gc_collections") if k in res})
+            w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "overruns_in_spin",
+                                                             "skipped", "bad_frames", "reused", "gc_collections",
+                                                             "phase_s", "probe") if k in res})
     if p.exists():
         res = load_result(p)
         if "events" in res:

@@ -1,7 +1,8 @@
 """The plant simulator in real-time mode: the wall clock sets the timing.
 
-The plant publishes measurement k at wall time t0 + k h, holding the exact
-state x(k h); it applies each actuation at the moment it arrives plus the
+The plant publishes measurement k at t0 + k h, holding the exact state
+x(k h), with t0 on the grid of multiples of h of CLOCK_MONOTONIC (so the
+controller knows the sample instants); it applies each actuation at the moment it arrives plus the
 injected latency ``tau`` from the config, and integrates exactly (matrix
 exponentials of the ZOH helper) between these events. So the latency the
 loop experiences is the real one of the bus and the operating system, plus
@@ -23,6 +24,7 @@ import numpy as np
 from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, decode, pack_end_into, pack_measurement_into
 from bus.errors import CodecError
 from bus.transport import Channel
+from controller.clock import grid_start
 from controller.realtime import FrozenGC
 from controller.zoh import zoh
 from plant_sim.plant import Plant
@@ -148,8 +150,11 @@ class RealtimePlant:
         first_act = None
         last_act = None
         loss_after = self.timeout_periods * h
-        t0 = time.monotonic() + 0.05
-        t0_ns = time.time_ns() + 50_000_000  # plant time 0 on the common clock (ns since the epoch)
+        # sample instants on the grid k h of CLOCK_MONOTONIC: the controller puts its deadlines at
+        # a known phase after them without a handshake
+        now_m, now_ns = time.monotonic(), time.time_ns()
+        t0 = grid_start(now_m, h, 0.05)
+        t0_ns = now_ns + int(round((t0 - now_m) * 1e9))  # plant time 0 on the common clock (ns since the epoch)
         k = 0
         safe = 0.0
         end_at = None

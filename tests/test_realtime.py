@@ -59,10 +59,8 @@ def test_realtime_over_inproc_is_refused(seed_cfg):
 
 @pytest.fixture(scope="module", params=("zenoh", "can"))
 def rt_run(request, seed_cfg, tmp_path_factory):
-    # a shared 2-core test machine: allow more silent periods than the default 3 so that load
-    # spikes from other tests do not end the run; the loss test below uses the default
+    # the default loss window (50 periods), the default phase alignment and CPU isolation
     cfg = with_overrides(seed_cfg, transport=request.param, mode="realtime", duration=3.0)
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=200))
     log = tmp_path_factory.mktemp("rt") / f"{request.param}.mcap"
     o = run(cfg, record=True, log=str(log))
     return request.param, cfg, o
@@ -77,6 +75,16 @@ def test_realtime_run_completes_with_timing(rt_run):
     n = int(round(cfg.simulation.duration / cfg.simulation.h)) + 1
     info = {k: v for k, v in s.items() if not isinstance(v, (list, dict))}
     assert s["cycles"] + s["skipped_cycles"] <= n, info
+    assert 0 <= s["overruns_in_spin"] <= s["overruns"], info
+    # deadlines phase_s after the plant's sample grid, chosen in [phase_fraction, 0.9] h by the probe
+    h = cfg.simulation.h
+    assert cfg.run.phase_fraction * h - 1e-9 <= s["phase_s"] <= 0.9 * h + 1e-9, info
+    probe = s["stall_probe"]
+    assert probe is not None and probe["phase_s"] == s["phase_s"], info
+    assert probe["hits_per_s"] <= probe["nominal_hits_per_s"], probe
+    # the newest measurement at a deadline is this grid instant's: its age is below the phase
+    # (plus the plant's own lateness), not a period more
+    assert 0.0 < s["meas_age_p50_s"] < s["phase_s"] + 0.2 * h, info
     assert s["cycles"] > 0.8 * n, info
     assert s["gc_collections_in_loop"] == 0, info
     assert 0 < s["latency_p50_s"] < 0.05, info
@@ -110,6 +118,27 @@ def test_sched_fifo_and_affinity_where_permitted(role, prio):
         assert cpus.strip() != "[0]" or os.cpu_count() == 1, "the plant must not take the controller's pinning"
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="CPU isolation needs two CPUs")
+@pytest.mark.parametrize("role", ["controller", "plant", "record"])
+def test_isolate_cpu_gives_the_loop_thread_a_cpu_of_its_own(role):
+    """run.isolate_cpu (default): every thread but the controller's loop thread runs on the
+    other CPUs, threads started after it (the bus's) included; the loop thread on the last CPU."""
+    code = ("import os, threading; from dstr.config import load_config;"
+            "from dstr.processes import _isolate_loop_cpu, _realtime_hygiene;"
+            "c = load_config('configs/default.toml'); allowed = os.sched_getaffinity(0);"
+            f"loop = _isolate_loop_cpu(c, {role!r});"
+            "box = {}; t = threading.Thread(target=lambda: box.update(cpus=os.sched_getaffinity(0))); t.start();"
+            f"t.join(); _realtime_hygiene(c, {role!r}, loop);"
+            "print(sorted(allowed), sorted(loop), sorted(box['cpus']), sorted(os.sched_getaffinity(0)))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    allowed, loop, thread, main = (json.loads(x) for x in p.stdout.strip().replace("] [", "]|[").split("|"))
+    assert loop == [max(allowed)], p.stdout
+    others = sorted(set(allowed) - set(loop))
+    assert thread == others, f"a thread started after the isolation must stay off the loop's CPU: {p.stdout}"
+    assert main == (loop if role == "controller" else others), p.stdout
+
+
 def test_realtime_timing_is_in_the_log(rt_run):
     tr, cfg, o = rt_run
     L = read_log(o.log)
@@ -139,7 +168,7 @@ def test_realtime_plant_loss_detected_within_periods(seed_cfg):
     import threading
 
     cfg = with_overrides(seed_cfg, transport="can", mode="realtime", duration=20.0)
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=50))
+    assert cfg.run.timeout_periods == 50  # the default
     box = {}
 
     def hook(role, proc):
@@ -172,3 +201,24 @@ def test_allocation_bench_small_counts():
     # start-up differs by a few hundred blocks, so over 1,000 extra steps 0 reads as |x| < 1,
     # while one allocation per step would read as >= 1
     assert out["allocs_per_step"] is not None and abs(out["allocs_per_step"]) < 1.0, out
+
+
+@pytest.mark.parametrize("align", [False, True])
+def test_deadline_phase_nominal_or_probed(seed_sys, align):
+    """Without alignment the deadlines sit at phase_fraction h after the grid; with it, at the
+    probe's quiet phase inside [phase_fraction, 0.9] h."""
+    from controller.realtime import RealtimeController
+
+    ctrl = RealtimeController(seed_sys.controller(), seed_sys.command, transport=None, run_tag=1, n_cycles=10,
+                              phase=0.3, align_phase=align)
+    keep = os.sched_getaffinity(0)
+    try:
+        phase_s, probe = ctrl._choose_phase()
+    finally:
+        os.sched_setaffinity(0, keep)  # the probe pins the calling thread
+    h = seed_sys.h
+    if not align:
+        assert phase_s == pytest.approx(0.3 * h) and probe is None
+    else:
+        assert 0.3 * h - 1e-9 <= phase_s <= 0.9 * h + 1e-9 and probe.phase_s == phase_s, probe
+        assert probe.hits_per_s <= probe.nominal_hits_per_s, probe
