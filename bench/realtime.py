@@ -110,6 +110,54 @@ def sleep_overshoot(n: int = 10_000, h: float = 1e-3, sleep_for: float = 8e-4) -
             "sleep_overshoot_max_s": float(over.max()), "sleeps": n}
 
 
+def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fraction: float = 0.1) -> dict:
+    """Overruns of a loop that does nothing but wait for its deadlines: the controller's loop
+    with the bus, the kernel and the recorder taken out. Same CPU as the real loop (the
+    highest one, as ``run.isolate_cpu`` picks), same phase choice, the same busy-wait;
+    ``busy_others`` keeps the other CPUs busy with a spinning process, as the plant, the
+    recorder and the bus threads keep them in a run. Whatever this loop misses, the platform
+    took: the floor under the real loop's figure."""
+    import subprocess
+
+    import numpy as np
+
+    from controller.clock import PROBE_S, PROBE_THRESHOLD_S, grid_start, quiet_phase, spin_until, stall_probe
+
+    keep = os.sched_getaffinity(0)
+    cpu = max(keep)
+    others = sorted(keep - {cpu})
+    load = []
+    if busy_others:
+        spin = "import os, time\nend = time.monotonic() + %f\nwhile time.monotonic() < end: pass" % (duration + 5)
+        load = [subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{c}}})\n" + spin])
+                for c in others]
+    try:
+        os.sched_setaffinity(0, {cpu})
+        time.sleep(0.2)
+        buf = np.zeros((20000, 2))
+        n = stall_probe(PROBE_S, PROBE_THRESHOLD_S, buf)
+        choice = quiet_phase(buf[:n], PROBE_S, h, 0.25, 0.9, 0.25)
+        steps = int(duration / h)
+        late = np.empty(steps)
+        spin_until(0.0)
+        t0 = grid_start(time.monotonic(), h, 0.01) + choice.phase_s
+        for k in range(steps):
+            d = t0 + k * h
+            late[k] = spin_until(d) - d
+    finally:
+        os.sched_setaffinity(0, keep)
+        for p in load:
+            p.kill()
+            p.wait(10)
+    # the real loop skips whole missed periods; count a stall once, as it does
+    over = late > late_fraction * h
+    starts = over & ~np.concatenate([[False], late[:-1] > h])
+    return {"cycles": steps, "overruns": int(starts.sum()), "late_over_h": int((late > h).sum()),
+            "wake_late_p99_s": float(np.percentile(late, 99)), "wake_late_max_s": float(late.max()),
+            "phase_s": choice.phase_s, "probe_hits_per_s": choice.hits_per_s,
+            "probe_nominal_hits_per_s": choice.nominal_hits_per_s, "cpu": cpu, "other_cpus_busy": busy_others}
+
+
 def host_steal_s() -> float | None:
     """Time the hypervisor ran something else on this VM's virtual CPUs, summed over CPUs
     (``steal`` in /proc/stat) [s]; None where unknown."""
@@ -126,7 +174,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--transports", default="zenoh,can")
-    ap.add_argument("--timeout-periods", type=int, default=3)
+    ap.add_argument("--timeout-periods", type=int, default=None, help="run.timeout_periods (default: the config's)")
+    ap.add_argument("--floor-duration", type=float, default=None,
+                    help="length of each bare-loop floor run (s; default --duration, 0: none)")
     ap.add_argument("--sched-fifo", action="store_true", help="run.sched_fifo = true (the controller at SCHED_FIFO 50)")
     ap.add_argument("--cpu", type=int, default=None, help="run.cpu_affinity = [CPU] for the controller")
     ap.add_argument("--spin", type=float, default=None, help="run.spin_s (s; >= h: busy-wait every period)")
@@ -135,12 +185,17 @@ def main(argv=None) -> int:
     rows = {}
     hot = hot_step_times()
     hot.update(sleep_overshoot())
+    floor_s = args.duration if args.floor_duration is None else args.floor_duration
+    floor = {}
+    if floor_s > 0 and len(os.sched_getaffinity(0)) > 1:
+        floor = {"other CPUs idle": platform_floor(floor_s, False), "other CPUs busy": platform_floor(floor_s, True)}
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
                                  duration=args.duration, log_dir=tmp)
             cfg = dataclasses.replace(cfg, run=dataclasses.replace(
-                cfg.run, timeout_periods=args.timeout_periods, sched_fifo=args.sched_fifo,
+                cfg.run, sched_fifo=args.sched_fifo,
+                timeout_periods=cfg.run.timeout_periods if args.timeout_periods is None else args.timeout_periods,
                 cpu_affinity=() if args.cpu is None else (args.cpu,),
                 spin_s=cfg.run.spin_s if args.spin is None else args.spin,
                 phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase))
@@ -153,17 +208,24 @@ def main(argv=None) -> int:
             s["messages"] = o.messages
             rows[tr] = s
     if args.json:
-        print(json.dumps({"realtime": rows, "hot": hot}))
+        print(json.dumps({"realtime": rows, "hot": hot, "floor": floor}))
         return 0
     us = lambda v: "n/a" if v is None else f"{v * 1e6:.1f}"
-    print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'skipped':>7} {'late p50':>9} {'late p99':>9} "
-          f"{'late max':>9} {'lat p50':>8} {'lat p99':>8} {'step p50':>8} {'step p99':>8}   (us)  host steal")
+    print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'in spin':>7} {'skipped':>7} {'late p50':>9} "
+          f"{'late p99':>9} {'late max':>9} {'lat p50':>8} {'lat p99':>8} {'step p50':>8} {'step p99':>8}   (us)  "
+          "phase (us)  host steal")
     for tr, s in rows.items():
-        print(f"{tr:<8} {s['status']:<9} {s.get('cycles', 0):>6} {s.get('overruns', 0):>8} {s.get('skipped_cycles', 0):>7} "
+        print(f"{tr:<8} {s['status']:<9} {s.get('cycles', 0):>6} {s.get('overruns', 0):>8} "
+              f"{s.get('overruns_in_spin', 0):>7} {s.get('skipped_cycles', 0):>7} "
               f"{us(s.get('wake_late_p50_s')):>9} {us(s.get('wake_late_p99_s')):>9} {us(s.get('wake_late_max_s')):>9} "
               f"{us(s.get('latency_p50_s')):>8} {us(s.get('latency_p99_s')):>8} {us(s.get('step_time_p50_s')):>8} "
-              f"{us(s.get('step_time_p99_s')):>8}        "
+              f"{us(s.get('step_time_p99_s')):>8}        {us(s.get('phase_s')):>10}  "
               f"{'n/a' if s.get('host_steal_s') is None else '%.2f s' % s['host_steal_s']}")
+    for name, f in floor.items():
+        print(f"bare deadline loop on CPU {f['cpu']}, {name}: {f['cycles']} cycles, overruns {f['overruns']} "
+              f"(late > h: {f['late_over_h']}), late p99 {us(f['wake_late_p99_s'])} us, max "
+              f"{us(f['wake_late_max_s'])} us, phase {us(f['phase_s'])} us (probe: {f['probe_hits_per_s']:.1f} "
+              f"stalls/s there, {f['probe_nominal_hits_per_s']:.1f}/s at 0.25 h)")
     print()
     print(f"hot in cache, per call: kernel_step {hot['kernel_step_hot_s'] * 1e6:.2f} us, whole cycle (decode, "
           f"step, encode) {hot['rt_cycle_hot_s'] * 1e6:.2f} us")
