@@ -112,7 +112,7 @@ def _probe_loop(cycles: int) -> dict:
     with open_transport(s, "alloc", frozenset({Channel.MEAS, Channel.END})) as tc, \
             open_transport(s, "alloc", frozenset({Channel.ACT, Channel.TELE})) as tf:
         ctrl = RealtimeController(kernel, sys_.command, tc, tag, cycles, timeout_periods=10 ** 6,
-                                  spin_s=0.0, late_fraction=0.5)
+                                  spin_s=0.0, late_fraction=0.5, align_phase=False)
         buf = bytearray(MEASUREMENT_STRUCT.size)
         pack_measurement_into(buf, 0, tag, 1, time.time_ns(), 0.0, 0.4, -0.2, 0.0)
         act = bytearray(48)

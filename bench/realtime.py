@@ -56,7 +56,7 @@ def hot_step_times(n: int = 200_000) -> dict:
     log = np.zeros((n + 1, len(LOG_COLUMNS)))
     args = (address_of(ws), ws.size, address_of(k.state), address_of(m), address_of(a), address_of(t),
             address_of(log), n + 1)
-    rt_cycle_at(*args, 48, 0.0, 1.0, 0.0, 0.0)
+    rt_cycle_at(*args, 48, 0.0, 1.0, 0.0, 0.0, 0.0)
     kernel_step(k.coef, k.state, 0.1, 0.2, 0.3)
     out = {}
     for name in ("kernel_step", "rt_cycle"):
@@ -70,7 +70,7 @@ def hot_step_times(n: int = 200_000) -> dict:
             else:
                 kf = 0.0
                 for _ in range(n):
-                    rt_cycle_at(*args, 48, kf, 1.0, 0.0, 0.0)
+                    rt_cycle_at(*args, 48, kf, 1.0, 0.0, 0.0, 0.0)
                     kf += 1.0
             best = min(best, (time.perf_counter() - t0) / n)
         out[name + "_hot_s"] = best
@@ -110,7 +110,8 @@ def sleep_overshoot(n: int = 10_000, h: float = 1e-3, sleep_for: float = 8e-4) -
             "sleep_overshoot_max_s": float(over.max()), "sleeps": n}
 
 
-def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fraction: float = 0.1) -> dict:
+def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fraction: float = 0.1,
+                   phase: float = 0.5) -> dict:
     """Overruns of a loop that does nothing but wait for its deadlines: the controller's loop
     with the bus, the kernel and the recorder taken out. Same CPU as the real loop (the
     highest one, as ``run.isolate_cpu`` picks), same phase choice, the same busy-wait;
@@ -136,7 +137,7 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
         time.sleep(0.2)
         buf = np.zeros((20000, 2))
         n = stall_probe(PROBE_S, PROBE_THRESHOLD_S, buf)
-        choice = quiet_phase(buf[:n], PROBE_S, h, 0.25, 0.9, 0.25)
+        choice = quiet_phase(buf[:n], PROBE_S, h, phase, max(phase, 0.9), phase)
         steps = int(duration / h)
         late = np.empty(steps)
         spin_until(0.0)
@@ -188,7 +189,11 @@ def main(argv=None) -> int:
     floor_s = args.duration if args.floor_duration is None else args.floor_duration
     floor = {}
     if floor_s > 0 and len(os.sched_getaffinity(0)) > 1:
-        floor = {"other CPUs idle": platform_floor(floor_s, False), "other CPUs busy": platform_floor(floor_s, True)}
+        dflt = load_config(ROOT / "configs" / "default.toml").run
+        floor = {"other CPUs idle": platform_floor(floor_s, False, late_fraction=dflt.late_fraction,
+                                                   phase=dflt.phase_fraction),
+                 "other CPUs busy": platform_floor(floor_s, True, late_fraction=dflt.late_fraction,
+                                                   phase=dflt.phase_fraction)}
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
@@ -225,7 +230,7 @@ def main(argv=None) -> int:
         print(f"bare deadline loop on CPU {f['cpu']}, {name}: {f['cycles']} cycles, overruns {f['overruns']} "
               f"(late > h: {f['late_over_h']}), late p99 {us(f['wake_late_p99_s'])} us, max "
               f"{us(f['wake_late_max_s'])} us, phase {us(f['phase_s'])} us (probe: {f['probe_hits_per_s']:.1f} "
-              f"stalls/s there, {f['probe_nominal_hits_per_s']:.1f}/s at 0.25 h)")
+              f"stalls/s there, {f['probe_nominal_hits_per_s']:.1f}/s at the nominal phase)")
     print()
     print(f"hot in cache, per call: kernel_step {hot['kernel_step_hot_s'] * 1e6:.2f} us, whole cycle (decode, "
           f"step, encode) {hot['rt_cycle_hot_s'] * 1e6:.2f} us")

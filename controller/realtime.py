@@ -82,6 +82,8 @@ _F_MEAS = 0
 _F_ACT = 48
 _F_TELE = 96
 _F_SIZE = 160
+# Columns of the cycle log (LOG_COLUMNS)
+_LOG_N = 15
 
 
 @intrinsic
@@ -146,7 +148,7 @@ def address_of(buf) -> int:
 
 @njit(cache=True, nogil=True)
 def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_rows, m_len, kf, wall_s, late_s,
-                prev_step_s):
+                prev_step_s, prev_cycle_s):
     """:func:`rt_cycle` on buffers given by address.
 
     Calling a numba function with array arguments allocates a small
@@ -158,19 +160,20 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
     frames_m = carray(_ptr(m_addr, np.uint8), (48,))
     frames_a = carray(_ptr(a_addr, np.uint8), (48,))
     frames_t = carray(_ptr(t_addr, np.uint8), (64,))
-    LOG = carray(_ptr(log_addr, np.float64), (log_rows, 14))
-    return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_step_s)
+    LOG = carray(_ptr(log_addr, np.float64), (log_rows, _LOG_N))
+    return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_step_s,
+                     prev_cycle_s)
 
 
 @njit(cache=True, nogil=True)
-def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s):
+def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s=0.0):
     """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (160 bytes)."""
     return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + 48], frames[_F_ACT:_F_ACT + 48],
-                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_step_s)
+                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s)
 
 
 @njit(cache=True, nogil=True)
-def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_step_s):
+def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s):
     """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
 
     Parameters
@@ -185,15 +188,16 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_ste
         Measurement in, actuation and telemetry out.
     m_len : int
         Length of the newest measurement frame (0: none yet).
-    LOG : (n, 13) ndarray
+    LOG : (n, 15) ndarray
         Row k receives [meas seq, wake late (s), measurement age (s), u, r,
-        xm1, xm2, th1, th2, thr, x1, x2]; column 12 of row k-1 the step time
-        of the previous cycle (s).
+        xm1, xm2, th1, th2, thr, x1, x2, -, wall time]; columns 12 and 14 of
+        row k-1 the step time and the cycle time of the previous cycle (s).
     kf : float
         Cycle index k.
-    wall_s, late_s, prev_step_s : float
+    wall_s, late_s, prev_step_s, prev_cycle_s : float
         Wall-clock time now (s since the epoch), wake-up lateness (s),
-        compute time of the previous cycle (s).
+        compute time of the previous cycle's step (s), and of the whole previous
+        cycle from wake-up to the last send (s).
 
     Returns
     -------
@@ -223,6 +227,7 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_ste
     k = int(kf)
     if k > 0:
         LOG[k - 1, 12] = prev_step_s
+        LOG[k - 1, 14] = prev_cycle_s
     if m_len != 48 or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[1] != tag:
         if m_len != 0:
             mem[4] += 1.0
@@ -284,7 +289,8 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_ste
 
 #: Columns of :attr:`RealtimeResult.log`.
 LOG_COLUMNS = ("meas_seq", "wake_late_s", "meas_age_s", "u", "r", "xm1", "xm2", "th1", "th2", "thr", "x1", "x2",
-               "step_s", "wall_s")
+               "step_s", "wall_s", "cycle_s")
+assert len(LOG_COLUMNS) == _LOG_N
 
 
 class RealtimeResult:
@@ -350,7 +356,7 @@ class RealtimeController:
 
     def __init__(self, kernel: DirectSTR, command: Command, transport, run_tag: int, n_cycles: int,
                  late_fraction: float = 0.1, timeout_periods: int = 3, startup_timeout_s: float = 30.0,
-                 spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.25,
+                 spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.5,
                  align_phase: bool = True) -> None:
         from bus.transport import Channel
 
@@ -415,7 +421,7 @@ class RealtimeController:
         rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), _KIND_MEAS, self.tag,
                         np.uint32(0), 0)
         rt_cycle_at(address_of(ws), ws.size, address_of(st), address_of(m), address_of(a), address_of(t),
-                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0)
+                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0, 0.0)
         spin_until(0.0)
 
     def _choose_phase(self) -> tuple[float, PhaseChoice | None]:
@@ -464,6 +470,7 @@ class RealtimeController:
             kf = 0.0
             silent = 0.0
             prev_step = 0.0
+            prev_cycle = 0.0
             overruns = 0.0
             in_spin = 0.0
             skipped = 0.0
@@ -512,7 +519,7 @@ class RealtimeController:
                             break
                     ts = perf()
                     code = rt_cycle_at(ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n, m_len, kf, wall(), late,
-                                       prev_step)
+                                       prev_step, prev_cycle)
                     prev_step = perf() - ts
                     if code == CYCLE_OK or code == CYCLE_DIVERGED:
                         send(ch_a, a_buf)
@@ -522,11 +529,13 @@ class RealtimeController:
                             message = ("controller: gains passed limits.theta_bound or became non-finite; "
                                        "output set to u = 0")
                             break
+                    prev_cycle = mono() - woke  # wake-up to the last send: poll, step, sends
                     kf += 1.0
             finally:
                 mem[1] = overruns
                 mem[2] = skipped
         if kf >= 1.0 and kf <= n_f:
             LOG[int(kf) - 1, 12] = prev_step
+            LOG[int(kf) - 1, 14] = prev_cycle
         return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall, in_spin, phase_s,
                               probe)

@@ -157,13 +157,13 @@ class RunConfig:
     peer_timeout_s: float = 2.0
     startup_timeout_s: float = 60.0
     retransmit_s: float = 0.05
-    timeout_periods: int = 50
+    timeout_periods: int = 200
     loss_action: str = "hold"
     late_fraction: float = 0.1
     cpu_affinity: tuple[int, ...] = ()
     sched_fifo: bool = False
     spin_s: float = 1.0e-3
-    phase_fraction: float = 0.25
+    phase_fraction: float = 0.5
     align_phase: bool = True
     isolate_cpu: bool = True
 

@@ -62,8 +62,9 @@ SCHEMAS = {
     "end": _schema("dstr.End", {"seq": _INT, "status": _INT, "send_ns": _INT},
                    "End of run from the plant (status 0 complete, 1 controller lost, 2 interrupted)."),
     "timing": _schema("dstr.Timing", {"seq": _INT, "meas_seq": _INT, "wake_late_s": _NUM, "meas_age_s": _NUM,
-                                      "step_s": _NUM},
-                      "Real-time controller cycle k: wake-up lateness, age of the measurement used, compute time."),
+                                      "step_s": _NUM, "cycle_s": _NUM},
+                      "Real-time controller cycle k: wake-up lateness, age of the measurement used, compute time "
+                      "of the step, time of the whole cycle (poll, step, sends)."),
     "applied": _schema("dstr.Applied", {"t_apply": _NUM, "u": _NUM, "t_meas": _NUM, "latency_s": _NUM},
                        "Real-time plant: actuation applied at plant time t_apply, answering the measurement "
                        "taken at t_meas; latency_s = arrival - t_meas (sensor to actuator)."),

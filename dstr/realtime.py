@@ -57,6 +57,9 @@ def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare
         "latency_max_s": pct(lat, 100),
         "step_time_p50_s": pct(L[:, col["step_s"]], 50),
         "step_time_p99_s": pct(L[:, col["step_s"]], 99),
+        "cycle_time_p50_s": pct(L[:, col["cycle_s"]], 50),
+        "cycle_time_p99_s": pct(L[:, col["cycle_s"]], 99),
+        "cycle_time_max_s": pct(L[:, col["cycle_s"]], 100),
         "meas_age_p50_s": pct(L[:, col["meas_age_s"]], 50),
         "meas_age_p99_s": pct(L[:, col["meas_age_s"]], 99),
         "actuations_applied": int(ev.shape[0]),
@@ -119,7 +122,9 @@ def realtime_report(cfg: Config, o, out: dict):
                 f"Wake-up lateness p50 {us(rt['wake_late_p50_s'])}, p99 {us(rt['wake_late_p99_s'])}, "
                 f"max {us(rt['wake_late_max_s'])}",
                 f"Sensor-to-actuator latency p50 {us(rt['latency_p50_s'])}, p99 {us(rt['latency_p99_s'])}",
-                f"Kernel step p50 {us(rt['step_time_p50_s'])}, p99 {us(rt['step_time_p99_s'])}; "
+                f"Kernel step p50 {us(rt['step_time_p50_s'])}, p99 {us(rt['step_time_p99_s'])}; whole cycle (poll, "
+                f"step, sends) p50 {us(rt['cycle_time_p50_s'])}, p99 {us(rt['cycle_time_p99_s'])}, max "
+                f"{us(rt['cycle_time_max_s'])}; "
                 f"measurement age p50 {us(rt['meas_age_p50_s'])}",
             ]
         if "theta_final" in rt:

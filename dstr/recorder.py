@@ -278,7 +278,8 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
                 w.write("timing", {"seq": int(k), "meas_seq": int(row[col["meas_seq"]]),
                                    "wake_late_s": float(row[col["wake_late_s"]]),
                                    "meas_age_s": float(row[col["meas_age_s"]]),
-                                   "step_s": float(row[col["step_s"]]) if np.isfinite(row[col["step_s"]]) else 0.0},
+                                   "step_s": float(row[col["step_s"]]) if np.isfinite(row[col["step_s"]]) else 0.0,
+                                   "cycle_s": float(row[col["cycle_s"]]) if np.isfinite(row[col["cycle_s"]]) else 0.0},
                         t_ns, t_ns, int(k))
             w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "overruns_in_spin",
                                                              "skipped", "bad_frames", "reused", "gc_collections",

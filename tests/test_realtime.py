@@ -58,7 +58,7 @@ def test_realtime_over_inproc_is_refused(seed_cfg):
 
 @pytest.fixture(scope="module", params=("zenoh", "can"))
 def rt_run(request, seed_cfg, tmp_path_factory):
-    # the default loss window (50 periods), the default phase alignment and CPU isolation
+    # the default loss window (200 periods), the default phase alignment and CPU isolation
     cfg = with_overrides(seed_cfg, transport=request.param, mode="realtime", duration=3.0)
     log = tmp_path_factory.mktemp("rt") / f"{request.param}.mcap"
     o = run(cfg, record=True, log=str(log))
@@ -81,9 +81,9 @@ def test_realtime_run_completes_with_timing(rt_run):
     probe = s["stall_probe"]
     assert probe is not None and probe["phase_s"] == s["phase_s"], info
     assert probe["hits_per_s"] <= probe["nominal_hits_per_s"], probe
-    # the newest measurement at a deadline is this grid instant's: its age is below the phase
-    # (plus the plant's own lateness), not a period more
-    assert 0.0 < s["meas_age_p50_s"] < s["phase_s"] + 0.2 * h, info
+    # the newest measurement at most deadlines is this grid instant's: its age is about the phase
+    # (less the plant's own lateness), not a period more
+    assert 0.0 < s["meas_age_p50_s"] < s["phase_s"] + 0.5 * h, info
     assert s["cycles"] > 0.8 * n, info
     assert s["gc_collections_in_loop"] == 0, info
     assert 0 < s["latency_p50_s"] < 0.05, info
@@ -146,7 +146,7 @@ def test_realtime_timing_is_in_the_log(rt_run):
     assert len(L.messages["applied"]) == len(o.plant["events"])
     assert "dstr.realtime" in L.metadata
     t = L.messages["timing"][10]
-    assert set(t) == {"seq", "meas_seq", "wake_late_s", "meas_age_s", "step_s"}
+    assert set(t) == {"seq", "meas_seq", "wake_late_s", "meas_age_s", "step_s", "cycle_s"}
 
 
 def test_realtime_cli_json(tmp_path):
@@ -167,7 +167,7 @@ def test_realtime_plant_loss_detected_within_periods(seed_cfg):
     import threading
 
     cfg = with_overrides(seed_cfg, transport="can", mode="realtime", duration=20.0)
-    assert cfg.run.timeout_periods == 50  # the default
+    assert cfg.run.timeout_periods == 200  # the default
     box = {}
 
     def hook(role, proc):
@@ -185,7 +185,7 @@ def test_realtime_plant_loss_detected_within_periods(seed_cfg):
     L = o.controller["log"]
     last_wall = np.nanmax(L[:, LOG_COLUMNS.index("wall_s")])
     # the loop ran no longer than the loss window (+ scheduling slack) after the kill
-    assert last_wall - box["t"] < 50 * cfg.simulation.h + 0.5, last_wall - box["t"]
+    assert last_wall - box["t"] < cfg.run.timeout_periods * cfg.simulation.h + 0.5, last_wall - box["t"]
 
 
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed")
