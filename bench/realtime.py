@@ -2,14 +2,17 @@
 
 Usage::
 
-    python bench/realtime.py [--json] [--duration 60] [--transports zenoh,can] [--timeout-periods 3]
-                             [--sched-fifo] [--cpu N] [--spin S] [--phase F]
+    python bench/realtime.py [--json] [--duration 60] [--transports zenoh,can] [--timeout-periods N]
+                             [--sched-fifo] [--cpu N] [--spin S] [--phase F] [--no-align] [--no-isolate]
+                             [--floor-duration S]
 
 Each transport runs the seed config in real-time mode (controller on its own
 monotonic clock with absolute deadlines, plant on the wall clock) for
 ``--duration`` seconds at h = 1 ms, with the MCAP recorder, and prints the
 run summary's timing figures beside the exact sampled loop at tau = the
-measured median sensor-to-actuator latency.
+measured median sensor-to-actuator latency. Before the runs it measures the
+floor: the overruns of a bare deadline loop (no bus, no kernel, no recorder)
+on the same CPU, with the other CPUs idle and busy.
 """
 
 from __future__ import annotations
@@ -182,6 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu", type=int, default=None, help="run.cpu_affinity = [CPU] for the controller")
     ap.add_argument("--spin", type=float, default=None, help="run.spin_s (s; >= h: busy-wait every period)")
     ap.add_argument("--phase", type=float, default=None, help="run.phase_fraction")
+    ap.add_argument("--no-align", action="store_true", help="run.align_phase = false (deadlines at the nominal phase)")
+    ap.add_argument("--no-isolate", action="store_true", help="run.isolate_cpu = false (the loop shares its CPU)")
     args = ap.parse_args(argv)
     rows = {}
     hot = hot_step_times()
@@ -203,7 +208,8 @@ def main(argv=None) -> int:
                 timeout_periods=cfg.run.timeout_periods if args.timeout_periods is None else args.timeout_periods,
                 cpu_affinity=() if args.cpu is None else (args.cpu,),
                 spin_s=cfg.run.spin_s if args.spin is None else args.spin,
-                phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase))
+                phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase,
+                align_phase=not args.no_align, isolate_cpu=not args.no_isolate))
             steal0 = host_steal_s()
             o = run(cfg, record=True)
             steal1 = host_steal_s()
