@@ -39,7 +39,7 @@ from dstr.analysis import Metrics, closed_loop_metrics
 from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
 from dstr.config import Config, config_to_dict, load_config, with_overrides
 from dstr.endpoints import dump_plan, plan_endpoints
-from dstr.processes import load_result
+from dstr.processes import OffLoopCpu, load_result
 from dstr.system import build_system
 
 __all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise", "summary_text",
@@ -320,7 +320,8 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
                     _stop(p, 2.0)
                 break
         info: dict = {}
-        exits = _supervise(procs, cfg, on_loop_done=lambda ex: _write_outcome(run_dir, procs, ex), info=info)
+        with OffLoopCpu(cfg):
+            exits = _supervise(procs, cfg, on_loop_done=lambda ex: _write_outcome(run_dir, procs, ex), info=info)
         wall = time.perf_counter() - t0
         res = {}
         for role in ("plant", "controller", "record"):

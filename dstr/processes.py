@@ -26,7 +26,7 @@ from dstr.endpoints import load_plan
 from dstr.system import build_system, design_from_config
 
 __all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for", "subscriptions",
-           "ignore_stop_signals"]
+           "ignore_stop_signals", "loop_cpus", "OffLoopCpu"]
 
 
 def exit_code_for(status: str) -> int:
@@ -125,6 +125,51 @@ def _isolate_loop_cpu(cfg, role: str) -> set[int] | None:
         return loop if cfg.run.cpu_affinity else None
     os.sched_setaffinity(0, others)
     return loop
+
+
+class OffLoopCpu:
+    """The launcher's side of ``run.isolate_cpu``: while the children run, every thread of the
+    launcher (which wakes every 20 ms to supervise them) keeps off the loop's CPU; the old
+    affinities come back on exit (``dstr.launcher.run`` is also called inside other programs).
+    Enter it after the children are started: they must inherit the full set to find the loop's
+    CPU."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self._saved: list = []
+
+    def __enter__(self) -> "OffLoopCpu":
+        import os
+
+        cfg = self.cfg
+        if cfg.run.mode != "realtime" or not cfg.run.isolate_cpu or not hasattr(os, "sched_setaffinity"):
+            return self
+        allowed = os.sched_getaffinity(0)
+        others = allowed - loop_cpus(cfg, allowed)
+        if not others:
+            return self
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+        for tid in tids:
+            try:
+                before = os.sched_getaffinity(tid)
+                os.sched_setaffinity(tid, others & before or others)
+                self._saved.append((tid, before))
+            except OSError:  # the thread ended meanwhile
+                pass
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        import os
+
+        saved, self._saved = self._saved, []
+        for tid, before in saved:
+            try:
+                os.sched_setaffinity(tid, before)
+            except OSError:
+                pass
 
 
 def _realtime_hygiene(cfg, role: str, loop: set[int] | None = None) -> None:

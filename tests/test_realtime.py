@@ -221,3 +221,36 @@ def test_deadline_phase_nominal_or_probed(seed_sys, align):
     else:
         assert 0.3 * h - 1e-9 <= phase_s <= 0.9 * h + 1e-9 and probe.phase_s == phase_s, probe
         assert probe.hits_per_s <= probe.nominal_hits_per_s, probe
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="CPU isolation needs two CPUs")
+def test_launcher_keeps_off_the_loop_cpu_while_supervising(seed_cfg):
+    """The launcher wakes every 20 ms; with run.isolate_cpu it stays off the loop's CPU while the
+    children run, and gets its own affinity back afterwards (run() is called inside pytest too)."""
+    import threading
+
+    from dstr.processes import OffLoopCpu, loop_cpus
+
+    cfg = with_overrides(seed_cfg, transport="can", mode="realtime")
+    before = os.sched_getaffinity(0)
+    loop = loop_cpus(cfg, before)
+    box = {}
+    ev, done = threading.Event(), threading.Event()
+
+    def worker():
+        ev.wait(10)
+        box["during"] = os.sched_getaffinity(0)
+        done.set()
+
+    th = threading.Thread(target=worker)
+    th.start()
+    with OffLoopCpu(cfg):
+        during = os.sched_getaffinity(0)
+        ev.set()
+        done.wait(10)
+    th.join(10)
+    assert during == before - loop, (before, during, loop)
+    assert box["during"] == before - loop, "a thread of the launcher stayed on the loop's CPU"
+    assert os.sched_getaffinity(0) == before
+    with OffLoopCpu(with_overrides(seed_cfg, transport="can")):  # lockstep: nothing moves
+        assert os.sched_getaffinity(0) == before
