@@ -59,7 +59,7 @@ def hot_step_times(n: int = 200_000) -> dict:
     log = np.zeros((n + 1, len(LOG_COLUMNS)))
     args = (address_of(ws), ws.size, address_of(k.state), address_of(m), address_of(a), address_of(t),
             address_of(log), n + 1)
-    rt_cycle_at(*args, 48, 0.0, 1.0, 0.0, 0.0, 0.0)
+    rt_cycle_at(*args, 48, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0)
     kernel_step(k.coef, k.state, 0.1, 0.2, 0.3)
     out = {}
     for name in ("kernel_step", "rt_cycle"):
@@ -73,7 +73,7 @@ def hot_step_times(n: int = 200_000) -> dict:
             else:
                 kf = 0.0
                 for _ in range(n):
-                    rt_cycle_at(*args, 48, kf, 1.0, 0.0, 0.0, 0.0)
+                    rt_cycle_at(*args, 48, kf, 1.0, 0.0, -1.0, 0.0, 0.0)
                     kf += 1.0
             best = min(best, (time.perf_counter() - t0) / n)
         out[name + "_hot_s"] = best
@@ -114,10 +114,10 @@ def sleep_overshoot(n: int = 10_000, h: float = 1e-3, sleep_for: float = 8e-4) -
 
 
 def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fraction: float = 0.1,
-                   phase: float = 0.5) -> dict:
+                   phase: float = 0.5, align: bool = True, cpu: int | None = None) -> dict:
     """Overruns of a loop that does nothing but wait for its deadlines: the controller's loop
     with the bus, the kernel and the recorder taken out. Same CPU as the real loop (the
-    highest one, as ``run.isolate_cpu`` picks), same phase choice, the same busy-wait;
+    highest one, as ``run.isolate_cpu`` picks, or ``cpu``), same phase choice, the same busy-wait;
     ``busy_others`` keeps the other CPUs busy with a spinning process, as the plant, the
     recorder and the bus threads keep them in a run. Whatever this loop misses, the platform
     took: the floor under the real loop's figure."""
@@ -125,10 +125,10 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
 
     import numpy as np
 
-    from controller.clock import PROBE_S, PROBE_THRESHOLD_S, grid_start, quiet_phase, spin_until, stall_probe
+    from controller.clock import choose_phase, grid_start, spin_until
 
     keep = os.sched_getaffinity(0)
-    cpu = max(keep)
+    cpu = max(keep) if cpu is None else cpu
     others = sorted(keep - {cpu})
     load = []
     if busy_others:
@@ -138,13 +138,12 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
     try:
         os.sched_setaffinity(0, {cpu})
         time.sleep(0.2)
-        buf = np.zeros((20000, 2))
-        n = stall_probe(PROBE_S, PROBE_THRESHOLD_S, buf)
-        choice = quiet_phase(buf[:n], PROBE_S, h, phase, max(phase, 0.9), phase)
+        choice = choose_phase(h, phase)
+        phase_s = choice.phase_s if align else phase * h
         steps = int(duration / h)
         late = np.empty(steps)
         spin_until(0.0)
-        t0 = grid_start(time.monotonic(), h, 0.01) + choice.phase_s
+        t0 = grid_start(time.monotonic(), h, 0.01) + phase_s
         for k in range(steps):
             d = t0 + k * h
             late[k] = spin_until(d) - d
@@ -158,7 +157,7 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
     starts = over & ~np.concatenate([[False], late[:-1] > h])
     return {"cycles": steps, "overruns": int(starts.sum()), "late_over_h": int((late > h).sum()),
             "wake_late_p99_s": float(np.percentile(late, 99)), "wake_late_max_s": float(late.max()),
-            "phase_s": choice.phase_s, "probe_hits_per_s": choice.hits_per_s,
+            "phase_s": phase_s, "probe_hits_per_s": choice.hits_per_s,
             "probe_nominal_hits_per_s": choice.nominal_hits_per_s, "cpu": cpu, "other_cpus_busy": busy_others}
 
 
@@ -195,10 +194,10 @@ def main(argv=None) -> int:
     floor = {}
     if floor_s > 0 and len(os.sched_getaffinity(0)) > 1:
         dflt = load_config(ROOT / "configs" / "default.toml").run
-        floor = {"other CPUs idle": platform_floor(floor_s, False, late_fraction=dflt.late_fraction,
-                                                   phase=dflt.phase_fraction),
-                 "other CPUs busy": platform_floor(floor_s, True, late_fraction=dflt.late_fraction,
-                                                   phase=dflt.phase_fraction)}
+        kw = dict(late_fraction=dflt.late_fraction, phase=dflt.phase_fraction if args.phase is None else args.phase,
+                  align=not args.no_align, cpu=args.cpu)
+        floor = {"other CPUs idle": platform_floor(floor_s, False, **kw),
+                 "other CPUs busy": platform_floor(floor_s, True, **kw)}
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
             cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
@@ -222,12 +221,12 @@ def main(argv=None) -> int:
         print(json.dumps({"realtime": rows, "hot": hot, "floor": floor}))
         return 0
     us = lambda v: "n/a" if v is None else f"{v * 1e6:.1f}"
-    print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'in spin':>7} {'skipped':>7} {'late p50':>9} "
+    print(f"{'transport':<8} {'status':<9} {'cycles':>6} {'overruns':>8} {'waiting':>7} {'skipped':>7} {'late p50':>9} "
           f"{'late p99':>9} {'late max':>9} {'lat p50':>8} {'lat p99':>8} {'step p50':>8} {'step p99':>8}   (us)  "
           "phase (us)  host steal")
     for tr, s in rows.items():
         print(f"{tr:<8} {s['status']:<9} {s.get('cycles', 0):>6} {s.get('overruns', 0):>8} "
-              f"{s.get('overruns_in_spin', 0):>7} {s.get('skipped_cycles', 0):>7} "
+              f"{s.get('overruns_waiting', 0):>7} {s.get('skipped_cycles', 0):>7} "
               f"{us(s.get('wake_late_p50_s')):>9} {us(s.get('wake_late_p99_s')):>9} {us(s.get('wake_late_max_s')):>9} "
               f"{us(s.get('latency_p50_s')):>8} {us(s.get('latency_p99_s')):>8} {us(s.get('step_time_p50_s')):>8} "
               f"{us(s.get('step_time_p99_s')):>8}        {us(s.get('phase_s')):>10}  "

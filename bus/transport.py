@@ -247,7 +247,9 @@ class Transport(abc.ABC):
         aside = self._aside
         if aside:
             # frames an earlier poll of another channel set aside come first, in order
-            for _ in range(len(aside)):
+            left = len(aside)
+            while left:  # a countdown: a range() would allocate on this path
+                left -= 1
                 rx = aside.popleft()
                 if rx.channel is channel:
                     got = len(rx.data)

@@ -25,8 +25,8 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.core.extending import intrinsic
 
-__all__ = ["monotonic_s", "spin_until", "stall_probe", "quiet_phase", "PhaseChoice", "grid_start",
-           "PROBE_S", "PROBE_THRESHOLD_S", "STALL_MARGIN_S"]
+__all__ = ["monotonic_s", "spin_until", "stall_probe", "probe_buffer", "quiet_phase", "choose_phase", "PhaseChoice",
+           "grid_start", "PROBE_S", "PROBE_THRESHOLD_S", "STALL_MARGIN_S", "PHASE_HI", "NOISE_HITS"]
 
 #: Length of the start-up stall probe (s): 30 periods of a 10 ms host timer.
 PROBE_S = 0.3
@@ -36,6 +36,12 @@ PROBE_THRESHOLD_S = 10e-6
 #: Guard band around each measured stall when scoring a phase (s): the onset jitters by a few
 #: microseconds, the length by tens.
 STALL_MARGIN_S = 50e-6
+#: Latest deadline phase the aligned search considers, as a fraction of h: later phases cost
+#: nearly a period of measurement age.
+PHASE_HI = 0.9
+#: Phases hit this many times more than the least-hit one still count as least hit: a periodic
+#: source hits 30-75 times in a probe, a one-off preemption once or twice.
+NOISE_HITS = 2
 
 
 @intrinsic
@@ -67,7 +73,18 @@ def monotonic_s():
 @njit(cache=True, nogil=True)
 def spin_until(deadline_s):
     """Busy-wait until ``time.monotonic() >= deadline_s`` with the interpreter lock released
-    (the bus's delivery thread runs meanwhile); returns the time it saw (s). Loop-safe."""
+    (the bus's delivery thread runs meanwhile). Loop-safe.
+
+    Parameters
+    ----------
+    deadline_s : float
+        Deadline on CLOCK_MONOTONIC (s).
+
+    Returns
+    -------
+    float
+        The first clock reading at or after the deadline (s).
+    """
     now = _monotonic_s()
     while now < deadline_s:
         now = _monotonic_s()
@@ -77,10 +94,22 @@ def spin_until(deadline_s):
 @njit(cache=True, nogil=True)
 def stall_probe(duration_s, threshold_s, out):
     """Read the clock back to back for ``duration_s`` and record every gap longer than
-    ``threshold_s`` as a row [start (s, CLOCK_MONOTONIC), length (s)] of ``out``.
+    ``threshold_s``. The interpreter lock is released: this measures the CPU, not Python.
 
-    Returns the number of rows written (at most ``out.shape[0]``). The interpreter lock is
-    released: this measures the CPU, not Python.
+    Parameters
+    ----------
+    duration_s : float
+        How long to probe (s).
+    threshold_s : float
+        Shortest gap recorded (s).
+    out : (n, 2) float64 ndarray
+        Receives one row [start (s, CLOCK_MONOTONIC), length (s)] per gap;
+        :func:`probe_buffer` sizes it so that it cannot fill.
+
+    Returns
+    -------
+    int
+        Rows written (at most ``out.shape[0]``).
     """
     t0 = _monotonic_s()
     prev = t0
@@ -94,6 +123,12 @@ def stall_probe(duration_s, threshold_s, out):
             n += 1
         prev = now
     return n
+
+
+def probe_buffer(duration_s: float = PROBE_S, threshold_s: float = PROBE_THRESHOLD_S) -> np.ndarray:
+    """A record for :func:`stall_probe` that cannot fill: gaps longer than ``threshold_s`` fit
+    at most ``duration_s / threshold_s`` times into the probe."""
+    return np.zeros((int(duration_s / threshold_s) + 2, 2))
 
 
 @dataclass(frozen=True)
@@ -145,8 +180,9 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
     margin_s : float
         Guard band added on both sides of every stall (s).
     clearance_s : float
-        Among the phases hit least, prefer those this far (s, at most h/4) from any phase hit
-        more: a stall whose onset drifts by tens of microseconds then still misses.
+        Among the phases hit least (within ``NOISE_HITS``), prefer those this far (s, at most
+        h/4) from any phase hit more: a stall whose onset drifts by tens of microseconds then
+        still misses.
     resolution_s : float
         Step of the phase search (s).
 
@@ -184,12 +220,13 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
             cover[i1 - nb] -= 1.0
     hits = np.cumsum(cover)[:nb]
     phases = np.arange(nb) / nb
-    window = (phases >= lo - 1e-12) & (phases <= hi + 1e-12)
-    idx = np.flatnonzero(window)
-    if idx.size == 0:
-        idx = np.array([int(round(nominal * nb)) % nb])
-    best = hits[idx].min()
-    cand = idx[hits[idx] == best]
+    # the bins inside [lo, hi]; the nominal bin is one of them (clamped), never a wrapped 0
+    i_lo = min(int(np.ceil(lo * nb - 1e-9)), nb - 1)
+    i_hi = max(i_lo, min(int(np.floor(hi * nb + 1e-9)), nb - 1))
+    idx = np.arange(i_lo, i_hi + 1)
+    i_nom = min(max(int(np.floor(nominal * nb + 0.5)), i_lo), i_hi)
+    best = hits[idx].min() + NOISE_HITS
+    cand = idx[hits[idx] <= best]
     worse = np.flatnonzero(hits > best)
     if worse.size:
         # circular distance (bins) from each candidate to the nearest phase hit more
@@ -200,7 +237,6 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
         clear = np.minimum(dist, cap)
         cand = cand[clear == clear.max()]
     pick = cand[np.argmin(np.abs(phases[cand] - nominal))]
-    i_nom = int(round(nominal * nb)) % nb
     lengths = stalls[:, 1]
     return PhaseChoice(
         phase_s=float(phases[pick] * h),
@@ -212,8 +248,31 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
     )
 
 
+def choose_phase(h: float, phase: float, probe_s: float = PROBE_S) -> PhaseChoice:
+    """Probe this CPU's stalls for ``probe_s`` (s) and choose the deadline phase in
+    [``phase``, max(``phase``, PHASE_HI)] h (:func:`quiet_phase`); ``phase`` is also the nominal."""
+    buf = probe_buffer(probe_s)
+    n = stall_probe(probe_s, PROBE_THRESHOLD_S, buf)
+    return quiet_phase(buf[:n], probe_s, h, phase, max(phase, PHASE_HI), phase)
+
+
 def grid_start(now_s: float, h: float, lead_s: float) -> float:
-    """The first sample instant of the grid k h (CLOCK_MONOTONIC, s) at least ``lead_s`` after
+    """The first sample instant of the grid k h on CLOCK_MONOTONIC at least ``lead_s`` after
     ``now_s``. The plant samples on this grid, so the controller knows where its samples fall
-    without a handshake."""
+    without a handshake.
+
+    Parameters
+    ----------
+    now_s : float
+        Now, on CLOCK_MONOTONIC (s).
+    h : float
+        Grid step, the sample period (s).
+    lead_s : float
+        Least time from now to the instant returned (s).
+
+    Returns
+    -------
+    float
+        ``ceil((now_s + lead_s) / h) * h`` (s).
+    """
     return float(np.ceil((now_s + lead_s) / h) * h)

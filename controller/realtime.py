@@ -6,15 +6,16 @@ the actuation and the telemetry, record the timing. Deadlines never drift
 (they are computed from t0, not accumulated); a cycle that starts more than
 ``late_fraction * h`` late counts as an overrun, and cycles whose deadline
 has already passed are skipped, not bunched (the ros2_control policy).
-An overrun whose deadline passed while the loop was already spinning for it
-is the platform's (the CPU was taken from a loop doing nothing but read the
-clock); the others are the loop's own (the previous cycle ran long).
+An overrun whose deadline passed while the loop was already waiting for it
+is the platform's (the timer woke the loop late, or the CPU was taken from a
+loop doing nothing but read the clock); the others are the loop's own (the
+previous cycle ran long).
 
 The deadlines sit at a phase after the plant's sample grid k h: the nominal
 ``phase_fraction * h``, or, with ``align_phase``, the phase in
 [phase_fraction, 0.9] h that a start-up probe of the CPU's periodic stalls
 (:mod:`controller.clock`) finds quiet. The loop thread stays on the CPU
-it probed.
+it probed until the loop ends.
 
 Loop hygiene: the garbage collector is frozen and disabled for the loop,
 every buffer is allocated by :meth:`RealtimeController.__init__`, counters
@@ -38,8 +39,7 @@ import numpy as np
 from numba import carray, njit, types
 from numba.core.extending import intrinsic
 
-from controller.clock import (PROBE_S, PROBE_THRESHOLD_S, PhaseChoice, grid_start, quiet_phase, spin_until,
-                              stall_probe)
+from controller.clock import PhaseChoice, choose_phase, grid_start, spin_until
 from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
 
@@ -123,6 +123,26 @@ def _gc_collections() -> int:
     return sum(s["collections"] for s in gc.get_stats())
 
 
+def _thread_affinity() -> set | None:
+    """The calling thread's CPU set (None where unknown)."""
+    import os
+
+    try:
+        return os.sched_getaffinity(0)
+    except (OSError, AttributeError):
+        return None
+
+
+def _set_thread_affinity(cpus: set | None) -> None:
+    import os
+
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except (OSError, AttributeError):
+            pass
+
+
 def _stay_on_this_cpu() -> None:
     """Pin the calling thread to the CPU it runs on: the phase of a hypervisor's periodic stalls
     differs between CPUs, so the loop must stay where it was probed. Best effort."""
@@ -148,7 +168,7 @@ def address_of(buf) -> int:
 
 @njit(cache=True, nogil=True)
 def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_rows, m_len, kf, wall_s, late_s,
-                prev_step_s, prev_cycle_s):
+                prev_row, prev_step_s, prev_cycle_s):
     """:func:`rt_cycle` on buffers given by address.
 
     Calling a numba function with array arguments allocates a small
@@ -161,19 +181,20 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
     frames_a = carray(_ptr(a_addr, np.uint8), (48,))
     frames_t = carray(_ptr(t_addr, np.uint8), (64,))
     LOG = carray(_ptr(log_addr, np.float64), (log_rows, _LOG_N))
-    return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_step_s,
+    return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
                      prev_cycle_s)
 
 
 @njit(cache=True, nogil=True)
-def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s=0.0):
+def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s=0.0, prev_row=-1.0):
     """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (160 bytes)."""
     return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + 48], frames[_F_ACT:_F_ACT + 48],
-                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s)
+                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s,
+                     kf - 1.0 if prev_row < 0.0 and kf > 0.0 else prev_row, prev_step_s, prev_cycle_s)
 
 
 @njit(cache=True, nogil=True)
-def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s):
+def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s, prev_cycle_s):
     """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
 
     Parameters
@@ -191,13 +212,15 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_ste
     LOG : (n, 15) ndarray
         Row k receives [meas seq, wake late (s), measurement age (s), u, r,
         xm1, xm2, th1, th2, thr, x1, x2, -, wall time]; columns 12 and 14 of
-        row k-1 the step time and the cycle time of the previous cycle (s).
+        the previous stepped cycle's row its step time and cycle time (s).
     kf : float
         Cycle index k.
-    wall_s, late_s, prev_step_s, prev_cycle_s : float
-        Wall-clock time now (s since the epoch), wake-up lateness (s),
-        compute time of the previous cycle's step (s), and of the whole previous
-        cycle from wake-up to the last send (s).
+    wall_s, late_s : float
+        Wall-clock time now (s since the epoch), wake-up lateness (s).
+    prev_row, prev_step_s, prev_cycle_s : float
+        Row of the last cycle that stepped (negative: none yet; skipped and
+        empty cycles in between have no row), and that cycle's step time (s)
+        and whole time from wake-up to the last send (s), known only now.
 
     Returns
     -------
@@ -225,9 +248,9 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_ste
     t_i64 = t_u8.view(np.int64)
     t_f64 = t_u8.view(np.float64)
     k = int(kf)
-    if k > 0:
-        LOG[k - 1, 12] = prev_step_s
-        LOG[k - 1, 14] = prev_cycle_s
+    if prev_row >= 0.0:
+        LOG[int(prev_row), 12] = prev_step_s
+        LOG[int(prev_row), 14] = prev_cycle_s
     if m_len != 48 or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[1] != tag:
         if m_len != 0:
             mem[4] += 1.0
@@ -297,9 +320,9 @@ class RealtimeResult:
     """Per-cycle record of a real-time run (rows of cycles that ran; NaN rows were skipped)."""
 
     __slots__ = ("status", "message", "log", "cycles", "overruns", "skipped", "bad_frames", "reused",
-                 "gc_collections", "wall_s", "overruns_in_spin", "phase_s", "probe")
+                 "gc_collections", "wall_s", "overruns_waiting", "phase_s", "probe")
 
-    def __init__(self, status, message, log, mem, gc_collections, wall_s, overruns_in_spin=0.0, phase_s=None,
+    def __init__(self, status, message, log, mem, gc_collections, wall_s, overruns_waiting=0.0, phase_s=None,
                  probe: PhaseChoice | None = None):
         self.status = status
         self.message = message
@@ -311,8 +334,8 @@ class RealtimeResult:
         self.reused = int(mem[5])
         self.gc_collections = gc_collections
         self.wall_s = wall_s
-        #: overruns whose deadline passed while the loop was spinning for it (the platform's)
-        self.overruns_in_spin = int(overruns_in_spin)
+        #: overruns whose deadline passed while the loop was waiting for it (the platform's)
+        self.overruns_waiting = int(overruns_waiting)
         #: deadline offset after the plant's sample grid k h (s)
         self.phase_s = phase_s
         #: the start-up stall probe, as a dict of PhaseChoice's fields (None: not aligned)
@@ -351,7 +374,8 @@ class RealtimeController:
         phase, and the low end of the aligned search).
     align_phase : bool
         Probe the CPU's periodic stalls at start-up and put the deadlines at the quietest
-        phase in [phase, 0.9] h (:func:`controller.clock.quiet_phase`).
+        phase in [phase, max(phase, controller.clock.PHASE_HI)] h (:func:`controller.clock.choose_phase`),
+        probed once the first measurement is in.
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport, run_tag: int, n_cycles: int,
@@ -373,8 +397,9 @@ class RealtimeController:
         self.spin_s = float(spin_s)
         self.thb = float(theta_bound)
         self.phase = float(phase)
+        if not 0.0 <= self.phase < 1.0:
+            raise ValueError(f"phase must be in [0, 1) (a fraction of h), got {phase!r}")
         self.align_phase = bool(align_phase)
-        self.probe_buf = np.zeros((20000, 2))
         # every buffer of the loop, allocated once; frames are bytearrays because the transports
         # copy bytearray to bytearray without allocating (any other source is copied first)
         self.meas_buf = bytearray(48)
@@ -421,7 +446,7 @@ class RealtimeController:
         rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), _KIND_MEAS, self.tag,
                         np.uint32(0), 0)
         rt_cycle_at(address_of(ws), ws.size, address_of(st), address_of(m), address_of(a), address_of(t),
-                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0, 0.0)
+                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0, 0.0, 0.0)
         spin_until(0.0)
 
     def _choose_phase(self) -> tuple[float, PhaseChoice | None]:
@@ -429,8 +454,7 @@ class RealtimeController:
         if not self.align_phase:
             return self.phase * self.h, None
         _stay_on_this_cpu()
-        n = stall_probe(PROBE_S, PROBE_THRESHOLD_S, self.probe_buf)
-        choice = quiet_phase(self.probe_buf[:n], PROBE_S, self.h, self.phase, max(self.phase, 0.9), self.phase)
+        choice = choose_phase(self.h, self.phase)
         return choice.phase_s, choice
 
     def _safe_state(self, kf: float) -> None:
@@ -446,10 +470,18 @@ class RealtimeController:
     def run(self) -> RealtimeResult:
         """Run the loop; returns when all cycles ran, the plant is lost, or a stop was requested."""
         self._warm_up()
-        phase_s, probe = self._choose_phase()
         if not self._wait_first():
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
+        # probe once every process of the run is up (and off this CPU with run.isolate_cpu)
+        keep = _thread_affinity()
+        try:
+            phase_s, probe = self._choose_phase()
+            return self._loop(phase_s, probe)
+        finally:
+            _set_thread_affinity(keep)  # an in-process caller gets its thread back as it was
+
+    def _loop(self, phase_s: float, probe: PhaseChoice | None) -> RealtimeResult:
         # loop-safe references: no attribute lookups that allocate inside the loop
         LOG, mem, h = self.log, self.mem, self.h
         ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n = self._addr
@@ -462,6 +494,8 @@ class RealtimeController:
         mono, wall, perf, sleep = time.monotonic, time.time, time.perf_counter, time.sleep
         status, message = "complete", ""
         m_len = 48  # the first measurement is in the buffer already
+        if poll(ch_m, m_buf) not in (0, 48):  # take what queued up during the probe, before the clock starts
+            m_len = 0
         with FrozenGC() as frozen:
             # the plant samples at k h on CLOCK_MONOTONIC: the first deadline is phase_s after
             # the next sample instant
@@ -469,10 +503,11 @@ class RealtimeController:
             start_wall = wall()
             kf = 0.0
             silent = 0.0
+            prev_row = -1.0  # the last cycle that stepped, and its step and cycle times
             prev_step = 0.0
             prev_cycle = 0.0
             overruns = 0.0
-            in_spin = 0.0
+            waiting = 0.0
             skipped = 0.0
             try:
                 while kf < n_f:
@@ -480,16 +515,15 @@ class RealtimeController:
                         status, message = "interrupted", "controller stopped by signal"
                         break
                     deadline = t0 + kf * h
-                    now = mono()
+                    now = mono()  # the loop is done with the previous cycle and starts to wait
                     if deadline - now > spin:
                         sleep(deadline - now - spin)
-                        now = mono()
                     woke = spin_until(deadline)
                     late = woke - deadline
                     if late > late_limit:
                         overruns += 1.0  # Python floats: a numpy scalar read would allocate
                         if now < deadline:
-                            in_spin += 1.0  # the CPU was taken while the loop only read the clock
+                            waiting += 1.0  # passed while the loop slept or read the clock: the platform's
                         if late >= h:
                             # missed whole periods: skip to the current one, do not bunch
                             missed = late // h
@@ -519,23 +553,25 @@ class RealtimeController:
                             break
                     ts = perf()
                     code = rt_cycle_at(ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n, m_len, kf, wall(), late,
-                                       prev_step, prev_cycle)
-                    prev_step = perf() - ts
+                                       prev_row, prev_step, prev_cycle)
+                    step = perf() - ts
                     if code == CYCLE_OK or code == CYCLE_DIVERGED:
                         send(ch_a, a_buf)
                         send(ch_t, t_buf)
+                        prev_row = kf
+                        prev_step = step
+                        prev_cycle = mono() - woke  # wake-up to the last send: poll, step, sends
                         if code == CYCLE_DIVERGED:
                             status = "diverged"
                             message = ("controller: gains passed limits.theta_bound or became non-finite; "
                                        "output set to u = 0")
                             break
-                    prev_cycle = mono() - woke  # wake-up to the last send: poll, step, sends
                     kf += 1.0
             finally:
                 mem[1] = overruns
                 mem[2] = skipped
-        if kf >= 1.0 and kf <= n_f:
-            LOG[int(kf) - 1, 12] = prev_step
-            LOG[int(kf) - 1, 14] = prev_cycle
-        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall, in_spin, phase_s,
+        if prev_row >= 0.0:
+            LOG[int(prev_row), 12] = prev_step
+            LOG[int(prev_row), 14] = prev_cycle
+        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall, waiting, phase_s,
                               probe)

@@ -113,8 +113,17 @@ def _isolate_loop_cpu(cfg, role: str) -> set[int] | None:
     """
     import os
 
+    if not hasattr(os, "sched_getaffinity"):
+        if role == "controller" and (cfg.run.isolate_cpu or cfg.run.cpu_affinity):
+            print("dstr controller: warning: no CPU affinity on this system; not isolating", file=sys.stderr)
+        return None
     allowed = os.sched_getaffinity(0)
     loop = loop_cpus(cfg, allowed)
+    if not loop <= allowed:
+        if role == "controller":
+            print(f"dstr controller: warning: run.cpu_affinity {sorted(loop)} names CPUs this run may not use "
+                  f"(allowed: {sorted(allowed)}); the loop stays where the system puts it", file=sys.stderr)
+        return None
     if not cfg.run.isolate_cpu:
         return loop if cfg.run.cpu_affinity else None
     others = allowed - loop
@@ -132,7 +141,7 @@ class OffLoopCpu:
     launcher (which wakes every 20 ms to supervise them) keeps off the loop's CPU; the old
     affinities come back on exit (``dstr.launcher.run`` is also called inside other programs).
     Enter it after the children are started: they must inherit the full set to find the loop's
-    CPU."""
+    CPU. Threads the launcher starts during the run inherit the reduced set and keep it."""
 
     def __init__(self, cfg) -> None:
         self.cfg = cfg
@@ -165,7 +174,13 @@ class OffLoopCpu:
         import os
 
         saved, self._saved = self._saved, []
+        try:
+            live = {int(t) for t in os.listdir("/proc/self/task")}
+        except OSError:
+            live = {tid for tid, _ in saved}
         for tid, before in saved:
+            if tid not in live:  # ended during the run: its id may be another thread's by now
+                continue
             try:
                 os.sched_setaffinity(tid, before)
             except OSError:

@@ -42,7 +42,7 @@ def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare
     out.update({
         "cycles": int(ctrl["cycles"]),
         "overruns": int(ctrl["overruns"]),
-        "overruns_in_spin": int(ctrl.get("overruns_in_spin", 0)),
+        "overruns_waiting": int(ctrl.get("overruns_waiting", 0)),
         "phase_s": ctrl.get("phase_s"),
         "stall_probe": ctrl.get("probe"),
         "skipped_cycles": int(ctrl["skipped"]),
@@ -111,7 +111,7 @@ def realtime_report(cfg: Config, o, out: dict):
                 lines.append(f"  {role}: {ln}")
         if "cycles" in rt:
             lines += [
-                f"Cycles {rt['cycles']}, overruns {rt['overruns']} ({rt['overruns_in_spin']} while spinning: "
+                f"Cycles {rt['cycles']}, overruns {rt['overruns']} ({rt['overruns_waiting']} while waiting: "
                 f"the platform's), skipped {rt['skipped_cycles']}, GC collections in loop "
                 f"{rt['gc_collections_in_loop']}",
                 f"Deadline phase {us(rt['phase_s'])} after the plant's samples" + (

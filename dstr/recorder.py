@@ -281,7 +281,7 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
                                    "step_s": float(row[col["step_s"]]) if np.isfinite(row[col["step_s"]]) else 0.0,
                                    "cycle_s": float(row[col["cycle_s"]]) if np.isfinite(row[col["cycle_s"]]) else 0.0},
                         t_ns, t_ns, int(k))
-            w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "overruns_in_spin",
+            w.metadata("dstr.realtime", {k: res[k] for k in ("status", "cycles", "overruns", "overruns_waiting",
                                                              "skipped", "bad_frames", "reused", "gc_collections",
                                                              "phase_s", "probe") if k in res})
     if p.exists():

@@ -98,13 +98,19 @@ def test_clock_matches_time_monotonic_and_spin_reaches_the_deadline():
 def test_stall_probe_sees_a_thread_that_shares_its_cpu():
     """A busy process pinned to the probe's CPU takes it for scheduler slices (milliseconds):
     the probe must record those gaps, with starts inside the probe and lengths above threshold."""
+    import select
+
     cpu = min(os.sched_getaffinity(0))
     busy = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n"
-                             "end = time.monotonic() + 5\nwhile time.monotonic() < end: pass"])
+                             "print('ready', flush=True)\n"
+                             "end = time.monotonic() + 10\nwhile time.monotonic() < end: pass"],
+                            stdout=subprocess.PIPE, text=True)
     keep = os.sched_getaffinity(0)
     try:
+        # probe only once the other process spins on that CPU (its start-up may be slow here)
+        assert select.select([busy.stdout], [], [], 30)[0], "the busy process did not start within 30 s"
+        assert busy.stdout.readline().strip() == "ready"
         os.sched_setaffinity(0, {cpu})
-        time.sleep(0.1)
         out = np.zeros((5000, 2))
         t0 = time.monotonic()
         n = stall_probe(0.3, 10e-6, out)
@@ -119,3 +125,24 @@ def test_stall_probe_sees_a_thread_that_shares_its_cpu():
     assert np.all(rows[:, 1] > 10e-6)
     assert np.all((rows[:, 0] >= t0 - 1e-3) & (rows[:, 0] <= t1)), "gap starts outside the probe"
     assert np.all(np.diff(rows[:, 0]) > 0)
+
+
+def test_one_stray_stall_does_not_move_the_phase():
+    """A one-off preemption next to the nominal phase is noise, not a source: the phase stays;
+    a periodic source there (30 hits in 0.3 s) moves it."""
+    stray = np.array([[1000.00055, 40e-6]])
+    c = quiet_phase(stray, 0.3, H, 0.5, 0.9, 0.5)
+    assert c.phase_s == pytest.approx(0.5e-3), c
+    periodic = _periodic(0.55e-3, 40e-6, 10e-3, 0.3)
+    c = quiet_phase(periodic, 0.3, H, 0.5, 0.9, 0.5)
+    assert c.phase_s > 0.5e-3 + 0.04e-3 and not _covered(c.phase_s, periodic, 50e-6), c
+
+
+@pytest.mark.parametrize("nominal", [0.999, 1 / 3, 0.5])
+def test_the_phase_stays_in_its_window(nominal):
+    """Rounding the nominal phase to the search grid never wraps it to 0 or leaves the window."""
+    for h in (1e-3, 1.005e-3, 7e-3):
+        c = quiet_phase(np.zeros((0, 2)), 0.3, h, nominal, max(nominal, 0.9), nominal)
+        # within one step of the search grid (5 us) of the window, and never a wrapped 0
+        assert nominal * h - 5e-6 <= c.phase_s <= max(nominal, 0.9) * h + 5e-6, (h, c)
+        assert c.phase_s < h, (h, c)

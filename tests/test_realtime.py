@@ -74,7 +74,7 @@ def test_realtime_run_completes_with_timing(rt_run):
     n = int(round(cfg.simulation.duration / cfg.simulation.h)) + 1
     info = {k: v for k, v in s.items() if not isinstance(v, (list, dict))}
     assert s["cycles"] + s["skipped_cycles"] <= n, info
-    assert 0 <= s["overruns_in_spin"] <= s["overruns"], info
+    assert 0 <= s["overruns_waiting"] <= s["overruns"], info
     # deadlines phase_s after the plant's sample grid, chosen in [phase_fraction, 0.9] h by the probe
     h = cfg.simulation.h
     assert cfg.run.phase_fraction * h - 1e-9 <= s["phase_s"] <= 0.9 * h + 1e-9, info
@@ -254,3 +254,112 @@ def test_launcher_keeps_off_the_loop_cpu_while_supervising(seed_cfg):
     assert os.sched_getaffinity(0) == before
     with OffLoopCpu(with_overrides(seed_cfg, transport="can")):  # lockstep: nothing moves
         assert os.sched_getaffinity(0) == before
+
+
+class _SlowPollBus:
+    """A stand-in transport: a fresh measurement at every poll, and every 50th poll busy for
+    2.5 ms (a cycle that runs long)."""
+
+    def __init__(self, tag: int) -> None:
+        self.tag, self.polls, self.sent = tag, 0, 0
+
+    def poll_latest_into(self, channel, buf) -> int:
+        from bus.codec import pack_measurement_into
+        from bus.transport import Channel
+
+        if channel is not Channel.MEAS:
+            return 0
+        self.polls += 1
+        if self.polls % 50 == 0:
+            end = time.monotonic() + 2.5e-3
+            while time.monotonic() < end:
+                pass
+        pack_measurement_into(buf, 0, self.tag, self.polls, time.time_ns(), self.polls * 1e-3, 0.1, 0.0, 0.0)
+        return 48
+
+    def send(self, channel, buf) -> None:
+        self.sent += 1
+
+
+def test_overruns_of_a_long_cycle_are_the_loops_own_and_its_time_is_logged(seed_sys):
+    """A cycle that runs 2.5 ms makes the next one late: counted as an overrun that is not the
+    platform's (the loop reached its wait after the deadline), with the missed periods skipped;
+    the long cycle's own row carries its cycle time, though the rows after it were skipped."""
+    from controller.realtime import RealtimeController
+
+    bus = _SlowPollBus(tag=9)
+    ctrl = RealtimeController(seed_sys.controller(), seed_sys.command, bus, run_tag=9, n_cycles=600,
+                              timeout_periods=10 ** 6, spin_s=1e-3, align_phase=False)
+    res = ctrl.run()
+    assert res.status == "complete", res.message
+    slow = bus.polls // 50
+    assert slow >= 8, bus.polls
+    own = res.overruns - res.overruns_waiting
+    assert own >= slow, (res.overruns, res.overruns_waiting, slow)
+    assert res.skipped >= slow, (res.skipped, slow)  # 1.5 ms late: one period skipped, the next 0.5 ms late
+    L = res.log[np.isfinite(res.log[:, 0])]
+    cyc, step = L[:, LOG_COLUMNS.index("cycle_s")], L[:, LOG_COLUMNS.index("step_s")]
+    assert np.all(np.isfinite(cyc)) and np.all(np.isfinite(step)), "a stepped cycle lost its timing"
+    assert np.all(cyc >= step), "a whole cycle shorter than its step"
+    assert (cyc >= 2.4e-3).sum() >= slow, f"the long cycles' times: {np.sort(cyc)[-slow:]}"
+    assert bus.sent == 2 * res.cycles  # actuation and telemetry each cycle
+
+
+def _cpus_allowed(pid: int, tid: int) -> set[int]:
+    text = open(f"/proc/{pid}/task/{tid}/status").read()
+    spec = next(ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("Cpus_allowed_list"))
+    out: set[int] = set()
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="CPU isolation needs two CPUs")
+def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(seed_cfg, tmp_path):
+    """During a real-time run over Zenoh (whose Rust runtime has threads of its own), read every
+    thread's CPU list from /proc: the controller's main (loop) thread alone is on the loop's CPU;
+    every other thread of the controller, the plant and the recorder is on the other CPUs."""
+    import threading
+
+    from dstr.processes import loop_cpus
+
+    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=6.0)
+    allowed = os.sched_getaffinity(0)
+    loop = loop_cpus(cfg, allowed)
+    pids, seen = {}, {}
+
+    def look():
+        # once the controller's main thread has moved onto the loop's CPU (its loop is about to
+        # start), read every thread of every process
+        end = time.monotonic() + 20.0
+        while time.monotonic() < end:
+            try:
+                if _cpus_allowed(pids["controller"], pids["controller"]) == loop:
+                    break
+            except (OSError, StopIteration, KeyError):
+                pass
+            time.sleep(0.1)
+        time.sleep(0.5)
+        for role, pid in pids.items():
+            try:
+                seen[role] = {int(t): _cpus_allowed(pid, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+            except (OSError, StopIteration) as exc:
+                seen[role] = repr(exc)
+
+    def hook(role, proc):
+        pids[role] = proc.pid
+        if role == "plant":
+            threading.Thread(target=look, daemon=True).start()
+
+    o = run(cfg, record=True, log=str(tmp_path / "iso.mcap"), on_spawn=hook)
+    assert o.status == "complete", (o.status, o.messages)
+    assert set(seen) == {"record", "controller", "plant"} and all(isinstance(v, dict) for v in seen.values()), seen
+    ctrl = seen["controller"]
+    assert len(ctrl) > 2, f"expected the bus's threads too: {ctrl}"
+    assert ctrl[pids["controller"]] == loop, f"the loop thread is not on its CPU: {ctrl}"
+    for role, tasks in seen.items():
+        for tid, cpus in tasks.items():
+            if role == "controller" and tid == pids["controller"]:
+                continue
+            assert cpus == allowed - loop, f"{role} thread {tid} may run on {sorted(cpus)}: {tasks}"
