@@ -324,18 +324,20 @@ def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(seed_cfg, tmp_pa
 
     from dstr.processes import loop_cpus
 
-    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=6.0)
+    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=8.0)
     allowed = os.sched_getaffinity(0)
     loop = loop_cpus(cfg, allowed)
     pids, seen = {}, {}
 
     def look():
-        # once the controller's main thread has moved onto the loop's CPU (its loop is about to
-        # start), read every thread of every process
-        end = time.monotonic() + 20.0
+        # once every process has opened its transport (zenoh's threads are up: isolation came
+        # before) and the controller's main thread has moved onto the loop's CPU, read every
+        # thread of every process; a cold start (numba compiling) takes seconds
+        end = time.monotonic() + 30.0
         while time.monotonic() < end:
             try:
-                if _cpus_allowed(pids["controller"], pids["controller"]) == loop:
+                if (_cpus_allowed(pids["controller"], pids["controller"]) == loop
+                        and all(len(os.listdir(f"/proc/{pid}/task")) >= 3 for pid in pids.values())):
                     break
             except (OSError, StopIteration, KeyError):
                 pass
