@@ -82,7 +82,6 @@ def test_controller_never_imports_plant_sim_nor_plant_coefficients():
             for n in names:
                 assert not n.startswith("plant_sim"), f"{path} imports {n}"
                 assert not n.startswith("dstr"), f"{path} imports {n} (the composition root)"
-        src = path.read_text()
         for forbidden in ("a0", "a1", "theta_star"):
             assert forbidden not in {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}, (path, forbidden)
     # and at run time: importing the controller does not load plant_sim

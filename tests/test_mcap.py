@@ -91,8 +91,8 @@ def test_replay_detects_one_altered_actuation_byte(lockstep_runs, tmp_path):
     _, o = lockstep_runs["h5ms_tau2.5ms", "can"]
     data = bytearray(Path(o.log).read_bytes())
     # the 1000th actuation body: change the last digit of its "u" value
-    needle = b'"seq": 1000, "t": '
-    starts = [i for i in range(len(data)) if data.startswith(b'{"seq": 1000, "t": ', i)]
+    needle = b'{"seq": 1000, "t": '
+    starts = [i for i in range(len(data)) if data.startswith(needle, i)]
     target = None
     for i in starts:
         j = data.find(b'"u": ', i, i + 200)
