@@ -113,11 +113,10 @@ def sleep_overshoot(n: int = 10_000, h: float = 1e-3, sleep_for: float = 8e-4) -
             "sleep_overshoot_max_s": float(over.max()), "sleeps": n}
 
 
-def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fraction: float = 0.1,
-                   phase: float = 0.5, align: bool = True, cpu: int | None = None) -> dict:
+def platform_floor(cfg, duration: float, busy_others: bool) -> dict:
     """Overruns of a loop that does nothing but wait for its deadlines: the controller's loop
-    with the bus, the kernel and the recorder taken out. Same CPU as the real loop (the
-    highest one, as ``run.isolate_cpu`` picks, or ``cpu``), same phase choice, the same busy-wait;
+    of ``cfg`` with the bus, the kernel and the recorder taken out. Same CPU as the real loop
+    (:func:`dstr.processes.loop_cpus`), same h, phase choice and overrun limit, the same busy-wait;
     ``busy_others`` keeps the other CPUs busy with a spinning process, as the plant, the
     recorder and the bus threads keep them in a run. Whatever this loop misses, the platform
     took: the floor under the real loop's figure."""
@@ -126,9 +125,11 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
     import numpy as np
 
     from controller.clock import choose_phase, grid_start, spin_until
+    from dstr.processes import loop_cpus
 
+    h, phase, align = cfg.simulation.h, cfg.run.phase_fraction, cfg.run.align_phase
     keep = os.sched_getaffinity(0)
-    cpu = max(keep) if cpu is None else cpu
+    cpu = min(loop_cpus(cfg, keep))
     others = sorted(keep - {cpu})
     load = []
     if busy_others:
@@ -153,7 +154,7 @@ def platform_floor(duration: float, busy_others: bool, h: float = 1e-3, late_fra
             p.kill()
             p.wait(10)
     # the real loop skips whole missed periods; count a stall once, as it does
-    over = late > late_fraction * h
+    over = late > cfg.run.late_fraction * h
     starts = over & ~np.concatenate([[False], late[:-1] > h])
     return {"cycles": steps, "overruns": int(starts.sum()), "late_over_h": int((late > h).sum()),
             "wake_late_p99_s": float(np.percentile(late, 99)), "wake_late_max_s": float(late.max()),
@@ -190,25 +191,22 @@ def main(argv=None) -> int:
     rows = {}
     hot = hot_step_times()
     hot.update(sleep_overshoot())
+    base = load_config(ROOT / "configs" / "default.toml")
+    base = dataclasses.replace(base, run=dataclasses.replace(
+        base.run, sched_fifo=args.sched_fifo,
+        timeout_periods=base.run.timeout_periods if args.timeout_periods is None else args.timeout_periods,
+        cpu_affinity=() if args.cpu is None else (args.cpu,),
+        spin_s=base.run.spin_s if args.spin is None else args.spin,
+        phase_fraction=base.run.phase_fraction if args.phase is None else args.phase,
+        align_phase=not args.no_align, isolate_cpu=not args.no_isolate))
     floor_s = args.duration if args.floor_duration is None else args.floor_duration
     floor = {}
     if floor_s > 0 and len(os.sched_getaffinity(0)) > 1:
-        dflt = load_config(ROOT / "configs" / "default.toml").run
-        kw = dict(late_fraction=dflt.late_fraction, phase=dflt.phase_fraction if args.phase is None else args.phase,
-                  align=not args.no_align, cpu=args.cpu)
-        floor = {"other CPUs idle": platform_floor(floor_s, False, **kw),
-                 "other CPUs busy": platform_floor(floor_s, True, **kw)}
+        floor = {"other CPUs idle": platform_floor(base, floor_s, False),
+                 "other CPUs busy": platform_floor(base, floor_s, True)}
     with tempfile.TemporaryDirectory(prefix="dstr-brt-") as tmp:
         for tr in args.transports.split(","):
-            cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=tr, mode="realtime",
-                                 duration=args.duration, log_dir=tmp)
-            cfg = dataclasses.replace(cfg, run=dataclasses.replace(
-                cfg.run, sched_fifo=args.sched_fifo,
-                timeout_periods=cfg.run.timeout_periods if args.timeout_periods is None else args.timeout_periods,
-                cpu_affinity=() if args.cpu is None else (args.cpu,),
-                spin_s=cfg.run.spin_s if args.spin is None else args.spin,
-                phase_fraction=cfg.run.phase_fraction if args.phase is None else args.phase,
-                align_phase=not args.no_align, isolate_cpu=not args.no_isolate))
+            cfg = with_overrides(base, transport=tr, mode="realtime", duration=args.duration, log_dir=tmp)
             steal0 = host_steal_s()
             o = run(cfg, record=True)
             steal1 = host_steal_s()

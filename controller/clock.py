@@ -219,15 +219,14 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
             cover[0] += 1.0
             cover[i1 - nb] -= 1.0
     hits = np.cumsum(cover)[:nb]
-    phases = np.arange(nb) / nb
     # the bins inside [lo, hi]; the nominal bin is one of them (clamped), never a wrapped 0
     i_lo = min(int(np.ceil(lo * nb - 1e-9)), nb - 1)
     i_hi = max(i_lo, min(int(np.floor(hi * nb + 1e-9)), nb - 1))
     idx = np.arange(i_lo, i_hi + 1)
     i_nom = min(max(int(np.floor(nominal * nb + 0.5)), i_lo), i_hi)
-    best = hits[idx].min() + NOISE_HITS
-    cand = idx[hits[idx] <= best]
-    worse = np.flatnonzero(hits > best)
+    tied = hits[idx].min() + NOISE_HITS  # hit at most this often: as good as the least-hit phase
+    cand = idx[hits[idx] <= tied]
+    worse = np.flatnonzero(hits > tied)
     if worse.size:
         # circular distance (bins) from each candidate to the nearest phase hit more
         ext = np.concatenate([worse - nb, worse, worse + nb])
@@ -236,10 +235,10 @@ def quiet_phase(stalls: np.ndarray, duration_s: float, h: float, lo: float, hi: 
         cap = max(1, int(min(clearance_s, h / 4.0) / h * nb))
         clear = np.minimum(dist, cap)
         cand = cand[clear == clear.max()]
-    pick = cand[np.argmin(np.abs(phases[cand] - nominal))]
+    pick = cand[np.argmin(np.abs(cand - i_nom))]
     lengths = stalls[:, 1]
     return PhaseChoice(
-        phase_s=float(phases[pick] * h),
+        phase_s=float(pick / nb * h),
         hits_per_s=float(hits[pick] / duration_s),
         nominal_hits_per_s=float(hits[i_nom] / duration_s),
         stalls_per_s=float(len(stalls) / duration_s),

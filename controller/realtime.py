@@ -123,38 +123,33 @@ def _gc_collections() -> int:
     return sum(s["collections"] for s in gc.get_stats())
 
 
-def _thread_affinity() -> set | None:
-    """The calling thread's CPU set (None where unknown)."""
-    import os
-
-    try:
-        return os.sched_getaffinity(0)
-    except (OSError, AttributeError):
-        return None
-
-
-def _set_thread_affinity(cpus: set | None) -> None:
-    import os
-
-    if cpus:
-        try:
-            os.sched_setaffinity(0, cpus)
-        except (OSError, AttributeError):
-            pass
-
-
-def _stay_on_this_cpu() -> None:
+def _stay_on_this_cpu() -> set | None:
     """Pin the calling thread to the CPU it runs on: the phase of a hypervisor's periodic stalls
-    differs between CPUs, so the loop must stay where it was probed. Best effort."""
+    differs between CPUs, so the loop must stay where it was probed. Best effort; returns the
+    CPU set it replaced (None: nothing changed)."""
     import os
 
     try:
-        if len(os.sched_getaffinity(0)) > 1:
+        before = os.sched_getaffinity(0)
+        if len(before) > 1:
             cpu = ctypes.CDLL(None, use_errno=True).sched_getcpu()
             if cpu >= 0:
                 os.sched_setaffinity(0, {cpu})
+                return before
     except (OSError, AttributeError):
         pass
+    return None
+
+
+def _restore_affinity(before: set | None) -> None:
+    """Undo :func:`_stay_on_this_cpu` (an in-process caller gets its thread back as it was)."""
+    import os
+
+    if before:
+        try:
+            os.sched_setaffinity(0, before)
+        except OSError:
+            pass
 
 
 def address_of(buf) -> int:
@@ -186,11 +181,11 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
 
 
 @njit(cache=True, nogil=True)
-def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_step_s, prev_cycle_s=0.0, prev_row=-1.0):
+def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_row=-1.0, prev_step_s=0.0, prev_cycle_s=0.0):
     """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (160 bytes)."""
     return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + 48], frames[_F_ACT:_F_ACT + 48],
-                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s,
-                     kf - 1.0 if prev_row < 0.0 and kf > 0.0 else prev_row, prev_step_s, prev_cycle_s)
+                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
+                     prev_cycle_s)
 
 
 @njit(cache=True, nogil=True)
@@ -450,10 +445,10 @@ class RealtimeController:
         spin_until(0.0)
 
     def _choose_phase(self) -> tuple[float, PhaseChoice | None]:
-        """The deadline offset after the grid k h (s), and the probe behind it."""
+        """The deadline offset after the grid k h (s), and the probe behind it (on this CPU:
+        the caller keeps the thread here for the loop)."""
         if not self.align_phase:
             return self.phase * self.h, None
-        _stay_on_this_cpu()
         choice = choose_phase(self.h, self.phase)
         return choice.phase_s, choice
 
@@ -474,12 +469,12 @@ class RealtimeController:
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
         # probe once every process of the run is up (and off this CPU with run.isolate_cpu)
-        keep = _thread_affinity()
+        before = _stay_on_this_cpu() if self.align_phase else None
         try:
             phase_s, probe = self._choose_phase()
             return self._loop(phase_s, probe)
         finally:
-            _set_thread_affinity(keep)  # an in-process caller gets its thread back as it was
+            _restore_affinity(before)
 
     def _loop(self, phase_s: float, probe: PhaseChoice | None) -> RealtimeResult:
         # loop-safe references: no attribute lookups that allocate inside the loop
@@ -493,9 +488,9 @@ class RealtimeController:
         lost_after = float(self.timeout_periods)
         mono, wall, perf, sleep = time.monotonic, time.time, time.perf_counter, time.sleep
         status, message = "complete", ""
-        m_len = 48  # the first measurement is in the buffer already
-        if poll(ch_m, m_buf) not in (0, 48):  # take what queued up during the probe, before the clock starts
-            m_len = 0
+        # take what queued up during the probe before the clock starts; the first measurement
+        # is in the buffer already
+        m_len = poll(ch_m, m_buf) or 48
         with FrozenGC() as frozen:
             # the plant samples at k h on CLOCK_MONOTONIC: the first deadline is phase_s after
             # the next sample instant

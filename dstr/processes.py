@@ -187,13 +187,11 @@ class OffLoopCpu:
                 pass
 
 
-def _realtime_hygiene(cfg, role: str, loop: set[int] | None = None) -> None:
-    """CPU affinity (``loop``, or ``run.cpu_affinity``) and SCHED_FIFO from config for the
+def _realtime_hygiene(cfg, role: str, loop: set[int] | None) -> None:
+    """CPU affinity (``loop``, from :func:`_isolate_loop_cpu`) and SCHED_FIFO from config for the
     controller's loop thread, where permitted; warn and go on where not."""
     import os
 
-    if loop is None and cfg.run.cpu_affinity:
-        loop = set(cfg.run.cpu_affinity)
     if role == "controller" and loop:
         try:
             os.sched_setaffinity(0, loop)

@@ -43,7 +43,7 @@ def test_rt_cycle_is_the_kernel_bit_for_bit(seed_sys):
         x1, x2 = rng.normal(size=2)
         rt_stamp_header(m, m.view(np.uint16), m.view(np.uint32), m.view(np.int64), 1, 77, np.uint32(k), 0)
         m.view(np.float64)[2:5] = (k * k1.h, x1, x2)
-        code = rt_cycle(ws, k1.state, fr, 48, LOG, float(k), 1.0, 0.0, 0.0)
+        code = rt_cycle(ws, k1.state, fr, 48, LOG, float(k), 1.0, 0.0)
         assert code == CYCLE_OK
         u = kernel_step(k2.coef, k2.state, x1, x2, command_value(ck, cp, k * k1.h))
         assert fr[48:96].view(np.float64)[3] == u, k
@@ -95,11 +95,12 @@ def test_realtime_run_completes_with_timing(rt_run):
 @pytest.mark.parametrize("role, prio", [("controller", 50), ("plant", None)])
 def test_sched_fifo_and_affinity_where_permitted(role, prio):
     """run.sched_fifo puts the controller's loop thread at SCHED_FIFO (or warns); affinity pins
-    it; the plant simulator keeps SCHED_OTHER and no pinning."""
-    code = ("import dataclasses, os; from dstr.config import load_config; from dstr.processes import _realtime_hygiene;"
+    it; the plant simulator keeps SCHED_OTHER and never gets the loop's CPU."""
+    code = ("import dataclasses, os; from dstr.config import load_config;"
+            "from dstr.processes import _isolate_loop_cpu, _realtime_hygiene;"
             "c = load_config('configs/default.toml');"
             "c = dataclasses.replace(c, run=dataclasses.replace(c.run, sched_fifo=True, cpu_affinity=(0,)));"
-            f"_realtime_hygiene(c, {role!r});"
+            f"_realtime_hygiene(c, {role!r}, _isolate_loop_cpu(c, {role!r}));"
             "print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, sorted(os.sched_getaffinity(0)))")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
@@ -210,11 +211,7 @@ def test_deadline_phase_nominal_or_probed(seed_sys, align):
 
     ctrl = RealtimeController(seed_sys.controller(), seed_sys.command, transport=None, run_tag=1, n_cycles=10,
                               phase=0.3, align_phase=align)
-    keep = os.sched_getaffinity(0)
-    try:
-        phase_s, probe = ctrl._choose_phase()
-    finally:
-        os.sched_setaffinity(0, keep)  # the probe pins the calling thread
+    phase_s, probe = ctrl._choose_phase()
     h = seed_sys.h
     if not align:
         assert phase_s == pytest.approx(0.3 * h) and probe is None
