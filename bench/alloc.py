@@ -2,7 +2,15 @@
 
 Usage::
 
-    python bench/alloc.py [--json] [--n1 2000] [--n2 12000] [--transports inproc,zenoh,can]
+    python bench/alloc.py [--json] [--n1 2000] [--n2 12000] [--transports zenoh,can]
+    python bench/alloc.py --counter native [--json] [--n1 500] [--n2 4500]
+
+With ``--counter native`` the loop row is counted at native speed instead:
+``bench/malloc_count.c``, compiled on the spot and preloaded, counts every
+malloc/calloc/realloc of the loop's own thread across ``RealtimeController.run``
+(``PYTHONMALLOC=malloc``, so CPython's object allocations are counted too). It
+takes seconds, where DHAT takes minutes, and it still reads one allocation per
+step as 1; the test suite uses it, and DHAT stays the proof.
 
 Each figure is ``(blocks(N2) - blocks(N1)) / (N2 - N1)``: the difference of
 two runs of the same program with ``PYTHONMALLOC=malloc`` (so every CPython
@@ -90,22 +98,65 @@ def per_step(probe: list[str], n1: int, n2: int, timeout: float = 900.0) -> dict
             "allocs_per_step": (b2 - b1) / (s2 - s1) if s2 != s1 else None}
 
 
-# ---- probes (run under valgrind) ---------------------------------------------------------------
+def build_malloc_count(out_dir: str) -> str:
+    """Compile bench/malloc_count.c into ``out_dir``; returns the shared library's path."""
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        raise RuntimeError("no C compiler (gcc or cc) to build bench/malloc_count.c")
+    lib = str(Path(out_dir) / "libmcount.so")
+    subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", lib, str(ROOT / "bench" / "malloc_count.c")],
+                   check=True, capture_output=True, timeout=120)
+    return lib
 
 
-def _probe_loop(cycles: int) -> dict:
-    """The real-time controller loop over the in-process transport."""
+def native_per_step(n1: int, n2: int, h: float = 0.001, timeout: float = 300.0) -> dict:
+    """Mallocs per step of the loop's own thread, counted at native speed (two runs, N1 and N2 cycles)."""
+    with tempfile.TemporaryDirectory(prefix="dstr-mcount-") as tmp:
+        lib = build_malloc_count(tmp)
+        env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=lib, OPENBLAS_NUM_THREADS="1")
+        outs = []
+        for n in (20, n1, n2):  # the first run fills numba's cache (a fresh clone compiles once)
+            p = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe", "loop", "--cycles", str(n),
+                                "--h", repr(h)], cwd=ROOT, capture_output=True, text=True, env=env, timeout=timeout)
+            if p.returncode != 0:
+                raise RuntimeError(f"probe failed ({p.returncode}): {p.stderr[-2000:]}")
+            outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    (_, o1, o2) = outs
+    if o1["mallocs"] is None:
+        raise RuntimeError("the preloaded counter was not found in the probe (LD_PRELOAD ignored?)")
+    ds = o2["steps"] - o1["steps"]
+    return {"mallocs_n1": o1["mallocs"], "mallocs_n2": o2["mallocs"], "steps_n1": o1["steps"], "steps_n2": o2["steps"],
+            "status": [o1["status"], o2["status"]], "h": h,
+            "allocs_per_step": (o2["mallocs"] - o1["mallocs"]) / ds if ds else None}
+
+
+# ---- probes (run under valgrind, or with the native counter) ---------------------------------------------------------------
+
+
+def _thread_mallocs():
+    """The calling thread's malloc count when bench/malloc_count.c is preloaded, else None."""
+    import ctypes
+
+    try:
+        get = ctypes.CDLL(None).dstr_mallocs
+    except AttributeError:
+        return None
+    get.restype = ctypes.c_long
+    return get
+
+
+def _probe_loop(cycles: int, h: float = 0.004) -> dict:
+    """The real-time controller loop over the in-process transport (``h`` slow enough for valgrind)."""
     from bus.codec import MEASUREMENT_STRUCT, pack_measurement_into
     from bus.settings import InprocSettings
     from bus.transport import Channel, open_transport
     from controller.realtime import RealtimeController
     from dstr.config import load_config
-    from dstr.system import build_system, design_from_config
+    from study.system import build_system, design_from_config
     from controller.kernel import DirectSTR
 
     cfg = load_config(ROOT / "configs" / "default.toml")
     sys_ = build_system(cfg)
-    h = 0.004  # slow enough that the loop keeps its deadlines under valgrind
     kernel = DirectSTR(design_from_config(cfg), h, cfg.adaptation.theta0, cfg.adaptation.xm0)
     s = InprocSettings(hub_name="alloc")
     tag = 77
@@ -132,10 +183,14 @@ def _probe_loop(cycles: int) -> dict:
         tf.poll_latest_into(Channel.TELE, tele)
         th = threading.Thread(target=feeder, daemon=True)
         th.start()
-        res = ctrl.run()
+        count = _thread_mallocs()
+        m0 = count() if count else 0
+        res = ctrl.run()  # the loop runs in this thread
+        m1 = count() if count else 0
         stop[0] = True
         th.join(timeout=5)
-    return {"steps": res.cycles, "status": res.status, "overruns": res.overruns, "gc": res.gc_collections}
+    return {"steps": res.cycles, "status": res.status, "overruns": res.overruns, "gc": res.gc_collections,
+            "mallocs": (m1 - m0) if count else None}
 
 
 def _probe_transport(name: str, cycles: int) -> dict:
@@ -184,12 +239,28 @@ def main(argv=None) -> int:
     ap.add_argument("--n1", type=int, default=2000)
     ap.add_argument("--n2", type=int, default=12000)
     ap.add_argument("--transports", default="zenoh,can", help="library rows (comma-separated; '' for none)")
+    ap.add_argument("--counter", choices=("dhat", "native"), default="dhat",
+                    help="dhat: valgrind DHAT, every thread (the proof); native: bench/malloc_count.c, the loop's thread")
+    ap.add_argument("--h", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--probe", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--cycles", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:
-        res = _probe_loop(args.cycles) if args.probe == "loop" else _probe_transport(args.probe.split(":")[1], args.cycles)
+        if args.probe == "loop":
+            res = _probe_loop(args.cycles, 0.004 if args.h is None else args.h)
+        else:
+            res = _probe_transport(args.probe.split(":")[1], args.cycles)
         print(json.dumps(res))
+        return 0
+    if args.counter == "native":
+        n1 = 500 if args.n1 == 2000 else args.n1  # native runs at h = 1 ms: fewer steps give seconds
+        n2 = 4500 if args.n2 == 12000 else args.n2
+        out = native_per_step(n1, n2)
+        if args.json:
+            print(json.dumps(out))
+        else:
+            print(f"controller loop thread, native counter: {out['mallocs_n1']} mallocs in {out['steps_n1']} steps, "
+                  f"{out['mallocs_n2']} in {out['steps_n2']}: {out['allocs_per_step']:.4f} per step")
         return 0
     if shutil.which("valgrind") is None:
         print("valgrind not found: install it (Debian: apt install valgrind) to count allocations", file=sys.stderr)

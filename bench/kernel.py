@@ -2,9 +2,9 @@
 
     python bench/kernel.py [--json] [--lanes N] [--batch-duration S] [--repeat R]
 
-* ``single``: :func:`dstr.sampled.run_single`, seed config, h = 1 ms, T = 40 s
+* ``single``: :func:`study.sampled.run_single`, seed config, h = 1 ms, T = 40 s
   (40,001 closed-loop samples, every one recorded), best of R.
-* ``batch``: :func:`dstr.sampled.run_batch` over N lanes (default 10^4: 100
+* ``batch``: :func:`study.sampled.run_batch` over N lanes (default 10^4: 100
   latencies 0..10 ms x 100 Gamma scales 0.5..2 at h = 1 ms), T = 10 s; the
   figure is config-steps per second of the whole call (setup included).
 * ``baseline``: the seed's Chapter13_Lesson3.py loop body -- a NumPy 7-vector,
@@ -37,8 +37,8 @@ import numba
 import numpy as np
 
 from dstr.config import load_config
-from dstr.sampled import Lane, run_batch, run_single
-from dstr.system import build_system
+from study.sampled import Lane, run_batch, run_single
+from study.system import build_system
 
 ROOT = Path(__file__).resolve().parent.parent
 

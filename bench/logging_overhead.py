@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.lockstep import lockstep_rate  # noqa: E402
-from dstr.mcaplog import log_arrays, read_log  # noqa: E402
+from recording.mcaplog import log_arrays, read_log  # noqa: E402
 
 __all__ = ["main"]
 

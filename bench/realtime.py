@@ -33,7 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from dstr.config import load_config, with_overrides  # noqa: E402
 from dstr.launcher import run  # noqa: E402
-from dstr.realtime import realtime_summary  # noqa: E402
+from study.realtime_summary import realtime_summary  # noqa: E402
 
 __all__ = ["main"]
 
@@ -46,7 +46,7 @@ def hot_step_times(n: int = 200_000) -> dict:
 
     from controller.kernel import kernel_step
     from controller.realtime import LOG_COLUMNS, address_of, rt_cycle_at, rt_stamp_header
-    from dstr.system import build_system
+    from study.system import build_system
 
     sys_ = build_system(load_config(ROOT / "configs" / "default.toml"))
     k = sys_.controller()

@@ -4,7 +4,7 @@
 
 Two figures, both on configs/sweep.toml's grid (h = 1 ... 300 ms, tau = 0 ... 400 ms):
 
-* ``in_process``: :func:`dstr.sweep.run_sweep` -- continuous reference, the 256
+* ``in_process``: :func:`study.sweep.run_sweep` -- continuous reference, the 256
   runs with departures, fitted orders and the three boundary bisections --
   plus the four PNG plots, best of R in one warm process;
 * ``cli``: ``dstr sweep --config configs/sweep.toml`` end to end in a fresh
@@ -32,9 +32,9 @@ import time
 from pathlib import Path
 
 from dstr.config import load_config
-from dstr.sweep import run_sweep
-from dstr.sweep_plots import write_plots
-from dstr.system import build_system, n_samples
+from study.sweep import run_sweep
+from study.plots import write_plots
+from study.system import build_system, n_samples
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "sweep.toml"

@@ -1,12 +1,7 @@
 """The one wire codec shared by every transport.
 
-Layout (little-endian, fixed; do not change without bumping :data:`VERSION`)::
-
-    header  16 B  <BBHIq   kind u8, version u8, run_tag u16, seq u32, send_ns i64
-    MEASUREMENT  48 B  header + <dddd    t [s], x1, x2, u_applied
-    ACTUATION    48 B  header + <ddqq    t [s], u, meas_recv_ns [ns], step_ns [ns]
-    TELEMETRY    64 B  header + <dddddd  r, xm1, xm2, th1, th2, thr
-    END          24 B  header + <q       status (0 complete, nonzero abort code)
+Layout: :mod:`bus.layout` (the one definition; do not change it without bumping
+:data:`VERSION`).
 
 ``send_ns`` is the sender's :func:`time.time_ns` at send (ns since the
 epoch).  Every frame size is a valid CAN FD payload length, so the same
@@ -27,6 +22,7 @@ import zlib
 from dataclasses import dataclass
 from typing import Union
 
+from bus import layout
 from bus.errors import (
     BadLength,
     BadVersion,
@@ -63,10 +59,10 @@ __all__ = [
 ]
 
 #: Wire format version carried in every header.
-VERSION = 1
+VERSION = layout.VERSION
 
 #: Header alone: kind, version, run_tag, seq, send_ns.
-HEADER = struct.Struct("<BBHIq")
+HEADER = struct.Struct("<" + layout.HEADER_FMT)
 #: Header size in bytes.
 HEADER_SIZE = HEADER.size
 
@@ -74,17 +70,19 @@ HEADER_SIZE = HEADER.size
 class Kind(enum.IntEnum):
     """Frame kind, the first header byte."""
 
-    MEASUREMENT = 1
-    ACTUATION = 2
-    TELEMETRY = 3
-    END = 4
+    MEASUREMENT = layout.KIND_MEAS
+    ACTUATION = layout.KIND_ACT
+    TELEMETRY = layout.KIND_TELE
+    END = layout.KIND_END
 
 
 # One Struct per kind covering header + payload, so packing is one call.
-MEASUREMENT_STRUCT = struct.Struct("<BBHIqdddd")
-ACTUATION_STRUCT = struct.Struct("<BBHIqddqq")
-TELEMETRY_STRUCT = struct.Struct("<BBHIqdddddd")
-END_STRUCT = struct.Struct("<BBHIqq")
+MEASUREMENT_STRUCT = struct.Struct(layout.frame_format(layout.MEAS_FIELDS))
+ACTUATION_STRUCT = struct.Struct(layout.frame_format(layout.ACT_FIELDS))
+TELEMETRY_STRUCT = struct.Struct(layout.frame_format(layout.TELE_FIELDS))
+END_STRUCT = struct.Struct(layout.frame_format(layout.END_FIELDS))
+assert (HEADER.size, MEASUREMENT_STRUCT.size, ACTUATION_STRUCT.size, TELEMETRY_STRUCT.size, END_STRUCT.size) == (
+    layout.HEADER_SIZE, layout.MEAS_SIZE, layout.ACT_SIZE, layout.TELE_SIZE, layout.END_SIZE)
 
 _STRUCTS: dict[int, struct.Struct] = {
     Kind.MEASUREMENT: MEASUREMENT_STRUCT,

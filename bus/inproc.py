@@ -11,6 +11,7 @@ import queue
 import threading
 import time
 
+from bus import layout as L
 from bus.settings import InprocSettings
 from bus.transport import Channel, Received, Transport, channel_index
 
@@ -79,7 +80,7 @@ class InprocTransport(Transport):
         self._hub: _Hub | None = None
         # Once an endpoint polls a channel, that channel is delivered to its slot (newest
         # wins, no allocation) instead of its queue: the real-time loop's mailbox.
-        self._slots = (_Slot(48), _Slot(48), _Slot(64), _Slot(24))  # MEAS, ACT, TELE, END
+        self._slots = (_Slot(L.MEAS_SIZE), _Slot(L.ACT_SIZE), _Slot(L.TELE_SIZE), _Slot(L.END_SIZE))  # channel_index order
         self._polled = [False, False, False, False]
 
     def _open(self) -> None:

@@ -39,6 +39,7 @@ import numpy as np
 from numba import carray, njit, types
 from numba.core.extending import intrinsic
 
+from bus import layout as L
 from controller.clock import PhaseChoice, choose_phase, grid_start, spin_until
 from controller.command import Command, command_value
 from controller.kernel import DirectSTR, kernel_step
@@ -46,10 +47,12 @@ from controller.kernel import DirectSTR, kernel_step
 __all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
            "spin_until", "FrozenGC", "LOG_COLUMNS"]
 
-_VERSION = 1
-_KIND_MEAS = 1
-_KIND_ACT = 2
-_KIND_TELE = 3
+# The wire layout's one definition (kinds, version, sizes, word offsets), as compile-time constants.
+_VERSION = L.VERSION
+_KIND_MEAS = L.KIND_MEAS
+_KIND_ACT = L.KIND_ACT
+_KIND_TELE = L.KIND_TELE
+_MS, _AS, _TS = L.MEAS_SIZE, L.ACT_SIZE, L.TELE_SIZE
 
 # rt_cycle status codes
 CYCLE_OK = 0
@@ -64,9 +67,9 @@ def rt_stamp_header(u8, u16, u32, i64, kind, tag, seq, send_ns):
     """Write a frame header in place (loop-safe)."""
     u8[0] = kind
     u8[1] = _VERSION
-    u16[1] = tag
-    u32[1] = seq
-    i64[1] = send_ns
+    u16[L.HDR_U16_TAG] = tag
+    u32[L.HDR_U32_SEQ] = seq
+    i64[L.HDR_W_SEND_NS] = send_ns
 
 
 # Workspace layout (float64): coefficients, loop memory, scalars, command parameters.
@@ -77,11 +80,11 @@ _WS_TAG = 27
 _WS_THB = 28
 _WS_CK = 29
 _WS_CP = 30
-# Frame area (uint8): measurement [0:48], actuation [48:96], telemetry [96:160].
+# Frame area (uint8): measurement, actuation, telemetry, back to back.
 _F_MEAS = 0
-_F_ACT = 48
-_F_TELE = 96
-_F_SIZE = 160
+_F_ACT = _F_MEAS + _MS
+_F_TELE = _F_ACT + _AS
+_F_SIZE = _F_TELE + _TS
 # Columns of the cycle log (LOG_COLUMNS)
 _LOG_N = 15
 
@@ -172,9 +175,9 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
     """
     ws = carray(_ptr(ws_addr, np.float64), (ws_n,))
     st = carray(_ptr(st_addr, np.float64), (5,))
-    frames_m = carray(_ptr(m_addr, np.uint8), (48,))
-    frames_a = carray(_ptr(a_addr, np.uint8), (48,))
-    frames_t = carray(_ptr(t_addr, np.uint8), (64,))
+    frames_m = carray(_ptr(m_addr, np.uint8), (_MS,))
+    frames_a = carray(_ptr(a_addr, np.uint8), (_AS,))
+    frames_t = carray(_ptr(t_addr, np.uint8), (_TS,))
     LOG = carray(_ptr(log_addr, np.float64), (log_rows, _LOG_N))
     return _rt_cycle(ws, st, frames_m, frames_a, frames_t, m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
                      prev_cycle_s)
@@ -182,9 +185,9 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
 
 @njit(cache=True, nogil=True)
 def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_row=-1.0, prev_step_s=0.0, prev_cycle_s=0.0):
-    """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (160 bytes)."""
-    return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + 48], frames[_F_ACT:_F_ACT + 48],
-                     frames[_F_TELE:_F_TELE + 64], m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
+    """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (``_F_SIZE`` bytes)."""
+    return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + _MS], frames[_F_ACT:_F_ACT + _AS],
+                     frames[_F_TELE:_F_TELE + _TS], m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
                      prev_cycle_s)
 
 
@@ -246,17 +249,17 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     if prev_row >= 0.0:
         LOG[int(prev_row), 12] = prev_step_s
         LOG[int(prev_row), 14] = prev_cycle_s
-    if m_len != 48 or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[1] != tag:
+    if m_len != _MS or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[L.HDR_U16_TAG] != tag:
         if m_len != 0:
             mem[4] += 1.0
             return CYCLE_BAD_FRAME
         return CYCLE_NO_DATA
-    x1 = m_f64[3]
-    x2 = m_f64[4]
-    if not (math.isfinite(x1) and math.isfinite(x2) and math.isfinite(m_f64[2])):
+    x1 = m_f64[L.MEAS_W_X1]
+    x2 = m_f64[L.MEAS_W_X2]
+    if not (math.isfinite(x1) and math.isfinite(x2) and math.isfinite(m_f64[L.MEAS_W_T])):
         mem[4] += 1.0
         return CYCLE_BAD_FRAME
-    seq = float(m_u32[1])
+    seq = float(m_u32[L.HDR_U32_SEQ])
     if seq <= mem[0] and mem[3] > 0.0:
         mem[5] += 1.0  # no newer measurement since the last cycle: used again, counted
     mem[0] = seq
@@ -265,7 +268,7 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     r = command_value(ck, cp, t)
     LOG[k, 0] = seq
     LOG[k, 1] = late_s
-    LOG[k, 2] = (now_ns - float(m_i64[1])) * 1e-9
+    LOG[k, 2] = (now_ns - float(m_i64[L.HDR_W_SEND_NS])) * 1e-9
     LOG[k, 4] = r
     xm1 = st[0]
     xm2 = st[1]
@@ -289,17 +292,17 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     send_ns = np.int64(now_ns)
     seq_out = np.uint32(k)
     rt_stamp_header(a_u8, a_u16, a_u32, a_i64, _KIND_ACT, tag, seq_out, send_ns)
-    a_f64[2] = m_f64[2]  # plant time of the measurement answered: the plant measures latency from it
-    a_f64[3] = u
-    a_i64[4] = send_ns  # the controller took the measurement at its wake-up
-    a_i64[5] = np.int64(prev_step_s * 1e9)
+    a_f64[L.ACT_W_T] = m_f64[L.MEAS_W_T]  # plant time of the measurement answered: the plant measures latency from it
+    a_f64[L.ACT_W_U] = u
+    a_i64[L.ACT_W_RECV_NS] = send_ns  # the controller took the measurement at its wake-up
+    a_i64[L.ACT_W_STEP_NS] = np.int64(prev_step_s * 1e9)
     rt_stamp_header(t_u8, t_u16, t_u32, t_i64, _KIND_TELE, tag, seq_out, send_ns)
-    t_f64[2] = r
-    t_f64[3] = xm1
-    t_f64[4] = xm2
-    t_f64[5] = th1
-    t_f64[6] = th2
-    t_f64[7] = thr
+    t_f64[L.TELE_W_R] = r
+    t_f64[L.TELE_W_XM1] = xm1
+    t_f64[L.TELE_W_XM2] = xm2
+    t_f64[L.TELE_W_TH1] = th1
+    t_f64[L.TELE_W_TH2] = th2
+    t_f64[L.TELE_W_THR] = thr
     if bad:
         return CYCLE_DIVERGED
     return CYCLE_OK
@@ -397,9 +400,9 @@ class RealtimeController:
         self.align_phase = bool(align_phase)
         # every buffer of the loop, allocated once; frames are bytearrays because the transports
         # copy bytearray to bytearray without allocating (any other source is copied first)
-        self.meas_buf = bytearray(48)
-        self.act_buf = bytearray(48)
-        self.tele_buf = bytearray(64)
+        self.meas_buf = bytearray(_MS)
+        self.act_buf = bytearray(_AS)
+        self.tele_buf = bytearray(_TS)
         self.act_arr = np.frombuffer(self.act_buf, dtype=np.uint8)
         self.ws = np.zeros(_WS_CP + self.params.size)
         self.ws[_WS_COEF:_WS_COEF + 20] = kernel.coef
@@ -411,7 +414,7 @@ class RealtimeController:
         self.mem = self.ws[_WS_MEM:_WS_MEM + 6]
         self.mem[0] = -1.0
         self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
-        self.end_buf = bytearray(24)
+        self.end_buf = bytearray(L.END_SIZE)
         # addresses for rt_cycle_at (the buffers above live as long as this object)
         self._addr = (address_of(self.ws), self.ws.size, address_of(self.kernel.state), address_of(self.meas_buf),
                       address_of(self.act_buf), address_of(self.tele_buf), address_of(self.log), self.n)
@@ -428,7 +431,7 @@ class RealtimeController:
     def _wait_first(self) -> bool:
         end = time.monotonic() + self.startup_timeout_s
         while time.monotonic() < end and not self._stop:
-            if self.tr.poll_latest_into(self._ch_meas, self.meas_buf) == 48:
+            if self.tr.poll_latest_into(self._ch_meas, self.meas_buf) == _MS:
                 return True
             time.sleep(0.0005)
         return False
@@ -436,12 +439,12 @@ class RealtimeController:
     def _warm_up(self) -> None:
         # compile / load every numba function the loop calls, on copies, before the clock starts
         ws, st, log = self.ws.copy(), self.kernel.state.copy(), np.zeros((1, len(LOG_COLUMNS)))
-        m, a, t = bytearray(48), bytearray(48), bytearray(64)
+        m, a, t = bytearray(_MS), bytearray(_AS), bytearray(_TS)
         mu = np.frombuffer(m, dtype=np.uint8)
         rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), _KIND_MEAS, self.tag,
                         np.uint32(0), 0)
         rt_cycle_at(address_of(ws), ws.size, address_of(st), address_of(m), address_of(a), address_of(t),
-                    address_of(log), 1, 48, 0.0, time.time(), 0.0, 0.0, 0.0, 0.0)
+                    address_of(log), 1, _MS, 0.0, time.time(), 0.0, 0.0, 0.0, 0.0)
         spin_until(0.0)
 
     def _choose_phase(self) -> tuple[float, PhaseChoice | None]:
@@ -456,7 +459,7 @@ class RealtimeController:
         a = self.act_arr
         rt_stamp_header(a, a.view(np.uint16), a.view(np.uint32), a.view(np.int64), _KIND_ACT, self.tag,
                         np.uint32(int(kf)), int(time.time() * 1e9))
-        a.view(np.float64)[3] = 0.0
+        a.view(np.float64)[L.ACT_W_U] = 0.0
         try:
             self.tr.send(self._ch_act, self.act_buf)
         except Exception:  # the bus may be gone: the safe state is best effort

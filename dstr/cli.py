@@ -13,29 +13,12 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import sys
-from typing import Callable
 
 from dstr.config import ConfigError
+from dstr.output import EXIT_INTERRUPTED, EXIT_USAGE
 
-__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_INTERRUPTED", "emit"]
-
-EXIT_OK = 0
-EXIT_FAIL = 1
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
-
-
-def emit(obj: dict, as_json: bool, human: Callable[[], str]) -> None:
-    """Print one JSON object on stdout (human text to stderr), or the human text on stdout."""
-    if as_json:
-        text = human()
-        if text:
-            print(text, file=sys.stderr)
-        print(json.dumps(obj, allow_nan=False))
-    else:
-        print(human())
+__all__ = ["main", "build_parser"]
 
 
 def _seconds_list(text: str) -> tuple[float, ...]:
@@ -53,13 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     c = sub.add_parser("continuous", help="integrate the seed's continuous 7-state closed loop")
-    c.add_argument("--config", default=None, help="TOML config (default configs/default.toml)")
+    c.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")
     c.add_argument("--method", choices=("rk4", "ivp"), default="rk4")
     c.add_argument("--csv", default=None, help="write every sample in the seed's CSV format")
     c.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     s = sub.add_parser("sweep", help="sweep sample period h and latency tau in process")
-    s.add_argument("--config", default=None)
+    s.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")
     s.add_argument("--h", type=_seconds_list, default=None, help="comma-separated sample periods (s)")
     s.add_argument("--tau", type=_seconds_list, default=None, help="comma-separated latencies (s)")
     s.add_argument("--duration", type=float, default=None)
@@ -69,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-boundaries", action="store_true", help="skip the stability-boundary bisections")
 
     r = sub.add_parser("run", help="run the controller and plant as separate processes over a bus")
-    r.add_argument("--config", default=None)
+    r.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")
     r.add_argument("--transport", choices=("zenoh", "can", "inproc"), default=None)
     r.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
     r.add_argument("--h", type=float, default=None)
@@ -98,7 +81,27 @@ def build_parser() -> argparse.ArgumentParser:
     rl = sub.add_parser("replay", help="replay an MCAP log through a fresh controller, bit for bit")
     rl.add_argument("log")
     rl.add_argument("--json", action="store_true")
+
+    cf = sub.add_parser("configs", help="list the shipped configs, or print one (`dstr configs show NAME`)")
+    cf.add_argument("action", nargs="?", choices=("show",), help="print a shipped config's TOML")
+    cf.add_argument("name", nargs="?", help="the shipped config to print")
     return p
+
+
+def _cmd_configs(args: argparse.Namespace) -> int:
+    from dstr.config import shipped_config_text, shipped_configs
+
+    if args.action is None:
+        if args.name is not None:
+            raise ConfigError(f"unexpected argument {args.name!r}: use `dstr configs show {args.name}`")
+        for name, line in shipped_configs().items():
+            print(f"{name:<15} {line}")
+        print("\n`dstr configs show NAME > my.toml` copies one; `--config NAME` or `--config my.toml` uses it.")
+        return 0
+    if args.name is None:
+        raise ConfigError("dstr configs show needs a NAME (see `dstr configs`)")
+    sys.stdout.write(shipped_config_text(args.name))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,11 +124,13 @@ def main(argv: list[str] | None = None) -> int:
 
             return cmd_process(args)
         if args.command == "report":
-            from dstr.report import cmd_report
+            from dstr.cmd_log import cmd_report
 
             return cmd_report(args)
+        if args.command == "configs":
+            return _cmd_configs(args)
         if args.command == "replay":
-            from dstr.replay import cmd_replay
+            from dstr.cmd_log import cmd_replay
 
             return cmd_replay(args)
     except ConfigError as exc:

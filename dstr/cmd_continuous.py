@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from dstr.cli import EXIT_FAIL, EXIT_OK, emit
+from dstr.output import EXIT_FAIL, EXIT_OK, emit
 from dstr.config import load_config
-from dstr.continuous import simulate_continuous, write_seed_csv
-from dstr.system import build_system
+from study.continuous import simulate_continuous, write_seed_csv
+from study.system import build_system
 
 __all__ = ["cmd_continuous"]
 

@@ -24,10 +24,10 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from dstr.cli import EXIT_OK  # noqa: E402
+from dstr.output import EXIT_OK  # noqa: E402
 from dstr.config import ConfigError, load_config  # noqa: E402
-from dstr.sweep import SweepResult, check_grid, clean_json, run_sweep  # noqa: E402
-from dstr.system import build_system, n_samples  # noqa: E402
+from study.sweep import GridError, SweepResult, check_grid, clean_json, run_sweep  # noqa: E402
+from study.system import build_system, n_samples  # noqa: E402
 
 __all__ = ["cmd_sweep", "CSV_COLUMNS", "format_table", "write_csv"]
 
@@ -98,6 +98,13 @@ def format_table(res: SweepResult) -> str:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    try:
+        return _cmd_sweep(args)
+    except GridError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     cfg = load_config(args.config)
     sw = cfg.sweep
@@ -130,7 +137,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     write_csv(out / "sweep.csv", res)
     plots = []
     if not args.no_plots:
-        from dstr.sweep_plots import write_plots
+        from study.plots import write_plots
 
         plots = write_plots(res, out)
     obj = res.to_json()

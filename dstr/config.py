@@ -37,6 +37,9 @@ __all__ = [
     "with_overrides",
     "validate",
     "DEFAULT_CONFIG",
+    "shipped_configs",
+    "shipped_config_text",
+    "resolve_config",
     "TRANSPORTS",
     "MODES",
 ]
@@ -44,8 +47,8 @@ __all__ = [
 TRANSPORTS = ("zenoh", "can", "inproc")
 MODES = ("lockstep", "realtime")
 
-#: configs/default.toml, relative to the repository root (the clone's cwd).
-DEFAULT_CONFIG = Path("configs/default.toml")
+#: The shipped config a run uses when none is given.
+DEFAULT_CONFIG = "default"
 
 
 class ConfigError(ValueError):
@@ -268,34 +271,71 @@ def config_to_dict(cfg: Config) -> dict:
     return conv(cfg)
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a config file (TOML, or JSON as written by the launcher).
+def shipped_configs() -> dict[str, str]:
+    """The configs installed with dstr (``configs/*.toml``): {name: first comment line}."""
+    from importlib.resources import files
 
-    Parameters
-    ----------
-    path : str or Path, optional
-        The file; ``None`` means ``configs/default.toml`` if it exists, else
-        the built-in defaults (the seed's worked example).
+    out = {}
+    for f in sorted(files("dstr.configs").iterdir(), key=lambda f: f.name):
+        if f.name.endswith(".toml"):
+            first = next((ln for ln in f.read_text(encoding="utf-8").splitlines() if ln.strip()), "")
+            out[f.name[:-5]] = first.lstrip("# ").strip()
+    return out
+
+
+def shipped_config_text(name: str) -> str:
+    """The TOML text of the shipped config ``name``.
 
     Raises
     ------
     ConfigError
-        Missing file, syntax error, unknown key, wrong type, or invalid value.
+        No shipped config has that name.
+    """
+    from importlib.resources import files
+
+    f = files("dstr.configs") / f"{name}.toml"
+    if not f.is_file():
+        raise ConfigError(f"no shipped config named {name!r} (shipped: {', '.join(shipped_configs())})")
+    return f.read_text(encoding="utf-8")
+
+
+def resolve_config(path: str | Path | None) -> tuple[str, str]:
+    """The text of the config ``path`` names, and how to call it in messages.
+
+    ``path`` is a file, or the name of a shipped config (``default``, ``can``, ...; see
+    ``dstr configs``); a file of that name in the current directory wins. ``None`` is
+    :data:`DEFAULT_CONFIG`.
     """
     if path is None:
-        if not DEFAULT_CONFIG.exists():
-            cfg = Config()
-            validate(cfg)
-            return cfg
         path = DEFAULT_CONFIG
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file not found: {p}")
-    text = p.read_text(encoding="utf-8")
+    if p.is_file():
+        return p.read_text(encoding="utf-8"), str(p)
+    name = str(path)
+    if "/" not in name and not name.endswith((".toml", ".json")) and name in shipped_configs():
+        return shipped_config_text(name), f"{name} (shipped)"
+    raise ConfigError(f"config file not found: {p} (or give a shipped config's name: {', '.join(shipped_configs())})")
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate a config (TOML, or JSON as written by the launcher).
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        A file, or a shipped config's name (:func:`resolve_config`); ``None`` means the
+        shipped ``default`` (the seed's worked example over Zenoh).
+
+    Raises
+    ------
+    ConfigError
+        Missing file, unknown name, syntax error, unknown key, wrong type, or invalid value.
+    """
+    text, label = resolve_config(path)
     try:
-        data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+        data = json.loads(text) if label.endswith(".json") else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"cannot parse config {p}: {exc}") from None
+        raise ConfigError(f"cannot parse config {label}: {exc}") from None
     cfg = config_from_dict(data)
     validate(cfg)
     return cfg
@@ -344,6 +384,7 @@ def validate(cfg: Config) -> None:
     """
     from controller.design import DesignError, STRDesign
     from plant_sim.plant import Plant, PlantError
+    from study.system import command_from_config
 
     s = cfg.simulation
     for key, v in (("simulation.h", s.h), ("simulation.dt", s.dt), ("simulation.duration", s.duration)):
@@ -414,7 +455,6 @@ def validate(cfg: Config) -> None:
     # hop limit 0, port, CAN FD): build them here, so a bad value stops `dstr run` before anything
     # starts, with the key named.
     from bus.errors import TransportConfigError
-    from dstr.endpoints import can_settings, zenoh_settings
 
     try:
         zenoh_settings(z)
@@ -444,21 +484,22 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sweep.boundary_tol must be > 0, got {sw.boundary_tol!r}")
 
 
-def command_from_config(c: CommandConfig):
-    """The :class:`controller.command.Command` a config describes."""
-    from controller.command import SEED_MULTISINE, Command
+def zenoh_settings(z: ZenohConfig, listen: tuple | None = None, connect: tuple | None = None):
+    """The :class:`bus.settings.ZenohSettings` a ``[transport.zenoh]`` table describes (validated by the bus).
 
-    sines = tuple(tuple(float(v) for v in t) for t in c.sines)
-    if c.kind == "sines" and not sines:
-        raise ValueError("command.sines must list [amplitude, omega, phase] terms when command.kind = 'sines'")
-    return Command(
-        kind=c.kind,
-        amplitude=c.amplitude,
-        offset=c.offset,
-        t0=c.t0,
-        period=c.period,
-        sines=sines if sines else SEED_MULTISINE,
-    )
+    ``listen`` / ``connect`` replace the table's endpoints (the launcher's per-run plan).
+    """
+    from bus.settings import ZenohSettings
+
+    return ZenohSettings(mode=z.mode, listen=tuple(z.listen) if listen is None else listen,
+                         connect=tuple(z.connect) if connect is None else connect,
+                         multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
+                         key_prefix=z.key_prefix, extra_json5=tuple(tuple(p) for p in z.extra_json5))
 
 
-__all__.append("command_from_config")
+def can_settings(c: CanConfig, port: int | None = None):
+    """The :class:`bus.settings.CanSettings` a ``[transport.can]`` table describes; ``port`` replaces its port."""
+    from bus.settings import CanSettings
+
+    return CanSettings(interface=c.interface, channel=c.channel, port=c.port if port is None else port,
+                       hop_limit=c.hop_limit, fd=c.fd, bitrate=c.bitrate, data_bitrate=c.data_bitrate)

@@ -18,29 +18,12 @@ import json
 from pathlib import Path
 
 from bus.ports import free_tcp_port, free_udp_port
-from bus.settings import CanSettings, InprocSettings, ZenohSettings, settings_from_dict, settings_to_dict
-from dstr.config import CanConfig, Config, ZenohConfig
+from bus.settings import InprocSettings, settings_from_dict, settings_to_dict
+from dstr.config import Config, can_settings, zenoh_settings
 
-__all__ = ["ROLES", "zenoh_settings", "can_settings", "plan_endpoints", "dump_plan", "load_plan"]
+__all__ = ["ROLES", "plan_endpoints", "dump_plan", "load_plan"]
 
 ROLES = ("plant", "controller", "record")
-
-
-def zenoh_settings(z: ZenohConfig, listen: tuple | None = None, connect: tuple | None = None) -> ZenohSettings:
-    """The bus settings a ``[transport.zenoh]`` table describes (validated by the bus).
-
-    ``listen`` / ``connect`` replace the table's endpoints (the launcher's per-run plan).
-    """
-    return ZenohSettings(mode=z.mode, listen=tuple(z.listen) if listen is None else listen,
-                         connect=tuple(z.connect) if connect is None else connect,
-                         multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
-                         key_prefix=z.key_prefix, extra_json5=tuple(tuple(p) for p in z.extra_json5))
-
-
-def can_settings(c: CanConfig, port: int | None = None) -> CanSettings:
-    """The bus settings a ``[transport.can]`` table describes; ``port`` replaces its port."""
-    return CanSettings(interface=c.interface, channel=c.channel, port=c.port if port is None else port,
-                       hop_limit=c.hop_limit, fd=c.fd, bitrate=c.bitrate, data_bitrate=c.data_bitrate)
 
 
 def plan_endpoints(cfg: Config, run_dir: Path, record: bool = True) -> dict:

@@ -35,12 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dstr.analysis import Metrics, closed_loop_metrics
-from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
+from study.metrics import Metrics, closed_loop_metrics
+from dstr.output import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
 from dstr.config import Config, config_to_dict, load_config, with_overrides
 from dstr.endpoints import dump_plan, plan_endpoints
-from dstr.processes import OffLoopCpu, load_result
-from dstr.system import build_system
+from dstr.processes import OffLoopCpu
+from recording.results import load_result
+from study.system import build_system
 
 __all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise", "summary_text",
            "install_signal_handlers"]
@@ -159,7 +160,7 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
     state or gains past the bound) as the last row, so the metrics say diverged.
     """
     if plant is None or ctrl is None or "u" not in plant:
-        return None, {}  # real-time runs are summarised by dstr.realtime
+        return None, {}  # real-time runs are summarised by study.realtime_summary
     n = int(min(plant["steps"], ctrl["steps"]))
     diverged = "diverged" in (plant.get("status"), ctrl.get("status"))
     if diverged and n < len(plant["x"]):
@@ -627,7 +628,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     out = outcome_json(o, sys_)
     if cfg.run.mode == "realtime":
-        from dstr.realtime import realtime_report
+        from study.realtime_summary import realtime_report
 
         human = realtime_report(cfg, o, out)
     else:

@@ -10,22 +10,19 @@ child outlives it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import signal
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from bus.codec import run_tag_for
 from bus.transport import Channel, open_transport
-from dstr.cli import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK
-from dstr.config import load_config
+from dstr.output import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK
+from dstr.config import config_to_dict, load_config
 from dstr.endpoints import load_plan
-from dstr.system import build_system, design_from_config
+from recording.results import save_result
+from study.system import build_system, design_from_config
 
-__all__ = ["cmd_process", "save_result", "save_result_dict", "load_result", "exit_code_for", "subscriptions",
+__all__ = ["cmd_process", "exit_code_for", "subscriptions",
            "ignore_stop_signals", "loop_cpus", "OffLoopCpu"]
 
 
@@ -36,36 +33,6 @@ def exit_code_for(status: str) -> int:
     if status == "interrupted":
         return EXIT_INTERRUPTED
     return EXIT_FAIL
-
-
-def save_result(path: str | Path, result) -> None:
-    """Write a service result dataclass as ``.npz`` (arrays) plus a JSON ``meta`` entry."""
-    arrays, meta = {}, {}
-    names = [f.name for f in dataclasses.fields(result)] if dataclasses.is_dataclass(result) else result.__slots__
-    for name in names:
-        v = getattr(result, name)
-        if isinstance(v, np.ndarray):
-            arrays[name] = v
-        else:
-            meta[name] = v
-    tmp = Path(str(path) + ".tmp.npz")
-    np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
-    tmp.replace(path)  # atomic: a reader never sees half a result
-
-
-def save_result_dict(path: str | Path, meta: dict) -> None:
-    """Write a plain dict result (no arrays) in the same format."""
-    tmp = Path(str(path) + ".tmp.npz")
-    np.savez(tmp, meta=np.array(json.dumps(meta)))
-    tmp.replace(path)
-
-
-def load_result(path: str | Path) -> dict:
-    """Read what :func:`save_result` wrote: a dict of arrays plus the meta fields."""
-    with np.load(path) as z:
-        out = {k: z[k] for k in z.files if k != "meta"}
-        out.update(json.loads(str(z["meta"])))
-    return out
 
 
 _PR_SET_PDEATHSIG = 1
@@ -258,8 +225,8 @@ def make_plant_service(cfg, transport, run_id):
 def make_controller_service(cfg, transport, run_id):
     from controller.kernel import DirectSTR
     from controller.service import ControllerService
-    from dstr.config import command_from_config
-    from dstr.system import n_samples
+    from study.system import command_from_config
+    from study.system import n_samples
 
     # The controller is built from the design alone: reference model, Q, Gamma, sgn(b).
     a = cfg.adaptation
@@ -315,9 +282,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     _die_with_parent()
     loop = _isolate_loop_cpu(cfg, role) if cfg.run.mode == "realtime" else None
     if role == "record":
-        from dstr.recorder import run_recorder
+        from recording.recorder import run_recorder
 
-        return run_recorder(cfg, plan["record"], args.run_id, args.log, args.out)
+        return run_recorder(cfg, config_to_dict(cfg), plan["record"], args.run_id, args.log, args.out,
+                            on_loop_end=ignore_stop_signals)
     with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode)) as tr:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)

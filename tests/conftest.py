@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from dstr.config import load_config
-from dstr.system import build_system
+from study.system import build_system
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dstr.config import CommandConfig
-from dstr.continuous import CSV_HEADER, simulate_continuous
-from dstr.system import build_system
+from study.continuous import CSV_HEADER, simulate_continuous
+from study.system import build_system
 from tests.conftest import replace_sim
 
 SEED_FINAL = np.array([-0.96011436, -0.70010735, 1.94714091])
@@ -94,7 +94,7 @@ def test_step_command_tracks_but_gains_do_not_converge(seed_cfg):
 
 
 def test_csv_header_is_the_seeds(tmp_path, seed_sys, rk4):
-    from dstr.continuous import write_seed_csv
+    from study.continuous import write_seed_csv
 
     p = tmp_path / "c.csv"
     write_seed_csv(p, rk4)

@@ -46,9 +46,9 @@ from bus.settings import CanSettings, ZenohSettings
 from bus.transport import Channel, open_transport
 from dstr.config import with_overrides
 from dstr.launcher import run, summary_text
-from dstr.mcaplog import read_log
-from dstr.sampled import run_single
-from dstr.system import build_system
+from recording.mcaplog import read_log
+from study.sampled import run_single
+from study.system import build_system
 from tests.conftest import ROOT, run_all_at_once
 
 PEER_TIMEOUT = 0.5

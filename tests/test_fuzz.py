@@ -31,8 +31,9 @@ from bus.settings import InprocSettings
 from bus.transport import Channel, Received, open_transport
 from controller.kernel import DirectSTR
 from controller.service import ControllerService
-from dstr.config import command_from_config, load_config
-from dstr.system import design_from_config, n_samples
+from dstr.config import load_config
+from study.system import command_from_config
+from study.system import design_from_config, n_samples
 from tests.conftest import ROOT
 
 RUN_ID = "fuzz-run"

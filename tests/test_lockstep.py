@@ -13,8 +13,8 @@ import pytest
 
 from dstr.config import with_overrides
 from dstr.launcher import run
-from dstr.sampled import run_single
-from dstr.system import build_system
+from study.sampled import run_single
+from study.system import build_system
 
 from tests.conftest import CASES, TRANSPORTS, run_all_at_once
 

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 
 from dstr.config import with_overrides
 from dstr.launcher import run
-from dstr.mcaplog import TOPICS, read_log
+from recording.mcaplog import TOPICS, read_log
 from tests.conftest import ROOT
 
 BUS = ("zenoh", "can")
@@ -182,7 +182,7 @@ def test_recorder_json_is_exactly_json_dumps_of_the_frame():
     from hypothesis import given, settings, strategies as st
 
     from bus.codec import Actuation, End, Measurement, Telemetry
-    from dstr.recorder import frame_json
+    from recording.recorder import frame_json
 
     def frame_to_body(msg, h):  # the oracle: each body as a dict, in the schemas' field order
         if isinstance(msg, Measurement):

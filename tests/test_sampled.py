@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from controller.command import command_value
-from dstr.continuous import simulate_continuous
-from dstr.sampled import Lane, _command_table, one_step_remainder, run_batch, run_single
-from dstr.sweep import fit_order
-from dstr.system import n_samples
+from study.continuous import simulate_continuous
+from study.sampled import Lane, _command_table, one_step_remainder, run_batch, run_single
+from study.sweep import fit_order
+from study.system import n_samples
 
 SEED_FINAL = np.array([-0.96011436, -0.70010735, 1.94714091])
 SEED_TAIL_RMS = 0.066983942

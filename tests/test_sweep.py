@@ -2,7 +2,7 @@
 fitted orders, JSON without NaN, and the `dstr sweep` command.
 
 The continuous reference is solve_ivp DOP853 (rtol 1e-10, atol 1e-12) dense output evaluated
-on each h's grid (dstr.sweep.continuous_reference). Bands are centred on the seed-config
+on each h's grid (study.sweep.continuous_reference). Bands are centred on the seed-config
 figures measured with it (quoted beside each assertion).
 """
 
@@ -18,12 +18,13 @@ import numpy as np
 import pytest
 
 from dstr.cli import main
-from dstr.config import ConfigError, load_config
-from dstr.sampled import Lane, run_batch
-from dstr.sweep import (
+from dstr.config import load_config
+from study.sampled import Lane, run_batch
+from study.sweep import (
     boundary_h,
     boundary_h_dV,
     boundary_tau,
+    GridError,
     check_grid,
     continuous_reference,
     fit_order,
@@ -145,14 +146,14 @@ def test_sweep_orders_without_enough_points():
     ((0.01,), (0.0,), float("nan"), "duration must be a finite number"),
 ])
 def test_bad_grid_is_a_config_error(hs, taus, T, msg):
-    with pytest.raises(ConfigError, match=msg):
+    with pytest.raises(GridError, match=msg):
         check_grid(hs, taus, T)
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(tol=0.0), "boundary_tol"), (dict(tau_at_h=0.0), "boundary_tau_at_h"),
                                      (dict(h_at_tau=-1.0), "boundary_h_at_tau")])
 def test_bad_boundary_settings_are_config_errors(seed_sys, kw, msg):
-    with pytest.raises(ConfigError, match=msg):
+    with pytest.raises(GridError, match=msg):
         run_sweep(seed_sys, (0.01,), (0.0,), 1.0, **kw)
 
 

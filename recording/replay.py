@@ -8,27 +8,24 @@ mismatch is printed and the exit status is 1.
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
-
 from controller.command import command_value
 from controller.kernel import DirectSTR, kernel_step
-from dstr.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, emit
-from dstr.config import command_from_config, config_from_dict, validate
-from dstr.mcaplog import log_arrays, read_log
-from dstr.system import design_from_config
+from recording.mcaplog import LogData, log_arrays
+from study.system import command_from_config, design_from_config
 
-__all__ = ["cmd_replay", "replay_log"]
+__all__ = ["replay_log", "replay_text"]
 
 
-def replay_log(path) -> dict:
-    """Replay a log; returns ``{"ok", "samples", "mismatch"}``."""
-    L = read_log(path)
-    if L.config is None:
-        raise ValueError(f"{path}: no dstr.config metadata record")
-    cfg = config_from_dict(L.config)
-    validate(cfg)
+def replay_log(L: LogData, cfg) -> dict:
+    """Replay a read log through a fresh kernel; returns ``{"ok", "samples", "mismatch", ...}``.
+
+    Parameters
+    ----------
+    L : LogData
+        From :func:`recording.mcaplog.read_log`.
+    cfg : dstr.config.Config
+        The run's config, rebuilt from the log's ``dstr.config`` record and validated.
+    """
     a = log_arrays(L)
     h = cfg.simulation.h
     k_ = DirectSTR(design_from_config(cfg), h, cfg.adaptation.theta0, cfg.adaptation.xm0)
@@ -51,21 +48,12 @@ def replay_log(path) -> dict:
             "expected_samples": int(round(cfg.simulation.duration / h)) + 1}
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    if not Path(args.log).is_file():
-        print(f"dstr replay: log not found: {args.log}", file=sys.stderr)
-        return EXIT_USAGE
-    res = replay_log(args.log)
-    res["log"] = args.log
-
-    def human() -> str:
-        if res["ok"]:
-            return f"replay OK: {res['samples']} samples, every actuation and gain identical bit for bit"
-        m = res["mismatch"]
-        if m is None:
-            return "replay FAILED: the log holds no complete sample"
-        return (f"replay MISMATCH at sample {m['seq']}, field {m['field']}: logged {m['logged']!r}, "
-                f"replayed {m['replayed']!r}")
-
-    emit(res, args.json, human)
-    return EXIT_OK if res["ok"] else EXIT_FAIL
+def replay_text(res: dict) -> str:
+    """The human verdict of :func:`replay_log`'s dict."""
+    if res["ok"]:
+        return f"replay OK: {res['samples']} samples, every actuation and gain identical bit for bit"
+    m = res["mismatch"]
+    if m is None:
+        return "replay FAILED: the log holds no complete sample"
+    return (f"replay MISMATCH at sample {m['seq']}, field {m['field']}: logged {m['logged']!r}, "
+            f"replayed {m['replayed']!r}")

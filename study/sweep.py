@@ -1,7 +1,7 @@
 """Sweeps of the sampled-data loop over sample period h and latency tau.
 
 What a sweep measures, per (h, tau) on the DESIGN's sampled-data convention:
-the DESIGN's run metrics (:class:`dstr.analysis.Metrics`), and the departure
+the DESIGN's run metrics (:class:`study.metrics.Metrics`), and the departure
 from the continuous theorem -- ``sup_dep_e`` = sup_k |e_k - e_c(t_k)|_inf and
 ``dep_theta`` = |theta_N - theta_c(t_N)|_inf, where the continuous closed loop
 (tau = 0, h -> 0) is integrated once by ``solve_ivp`` DOP853 (rtol 1e-10,
@@ -27,13 +27,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from dstr.analysis import Metrics
-from dstr.config import ConfigError
-from dstr.continuous import simulate_continuous
-from dstr.sampled import Lane, run_batch
-from dstr.system import System, n_samples
+from study.metrics import Metrics
+from study.continuous import simulate_continuous
+from study.sampled import Lane, run_batch
+from study.system import System, n_samples
 
 __all__ = [
+    "GridError",
     "REFERENCE_METHOD",
     "FIT_H_MAX",
     "N_SCAN",
@@ -114,7 +114,7 @@ class ContinuousReference:
 def continuous_reference(sys: System, t_end: float) -> ContinuousReference:
     """Integrate the continuous closed loop on [0, t_end] with dense output.
 
-    Uses :func:`dstr.continuous.simulate_continuous` (method ``"ivp"``), so the
+    Uses :func:`study.continuous.simulate_continuous` (method ``"ivp"``), so the
     reference is the same 7-state system that ``dstr continuous`` integrates.
     Its interpolation error (~1e-9, the RK4/ivp agreement measured in
     tests/test_continuous.py) is five orders below the smallest departure fitted.
@@ -124,6 +124,10 @@ def continuous_reference(sys: System, t_end: float) -> ContinuousReference:
     return ContinuousReference(float(tr.t[-1]), tr.extra["dense"], int(tr.extra["nfev"]))
 
 
+
+class GridError(ValueError):
+    """A sweep grid or boundary setting that cannot be run (the message names the value)."""
+
 # --------------------------------------------------------------------------- grid
 
 
@@ -132,23 +136,23 @@ def check_grid(hs: Sequence[float], taus: Sequence[float], duration: float) -> t
 
     Raises
     ------
-    ConfigError
+    GridError
         Empty list, non-finite value, h <= 0, tau < 0, h > duration, or duration <= 0.
     """
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0.0):
-        raise ConfigError(f"sweep duration must be a finite number > 0 s, got {duration!r}")
+        raise GridError(f"sweep duration must be a finite number > 0 s, got {duration!r}")
     if len(hs) == 0:
-        raise ConfigError("sweep h list must not be empty")
+        raise GridError("sweep h list must not be empty")
     if len(taus) == 0:
-        raise ConfigError("sweep tau list must not be empty")
+        raise GridError("sweep tau list must not be empty")
     for v in hs:
         if not math.isfinite(v) or not v > 0.0:
-            raise ConfigError(f"sweep h values must be finite and > 0 s, got {v!r}")
+            raise GridError(f"sweep h values must be finite and > 0 s, got {v!r}")
         if v > duration:
-            raise ConfigError(f"sweep h value {v!r} s exceeds the duration {duration!r} s")
+            raise GridError(f"sweep h value {v!r} s exceeds the duration {duration!r} s")
     for v in taus:
         if not math.isfinite(v) or v < 0.0:
-            raise ConfigError(f"sweep tau values must be finite and >= 0 s, got {v!r}")
+            raise GridError(f"sweep tau values must be finite and >= 0 s, got {v!r}")
     return tuple(sorted({float(v) for v in hs})), tuple(sorted({float(v) for v in taus}))
 
 
@@ -574,11 +578,11 @@ def run_sweep(sys: System, hs: Sequence[float], taus: Sequence[float], duration:
     """
     hs, taus = check_grid(hs, taus, duration)
     if not (math.isfinite(tol) and tol > 0.0):
-        raise ConfigError(f"sweep.boundary_tol must be finite and > 0 s, got {tol!r}")
+        raise GridError(f"sweep.boundary_tol must be finite and > 0 s, got {tol!r}")
     if boundaries and tau_at_h is not None and not (math.isfinite(tau_at_h) and 0.0 < tau_at_h <= duration):
-        raise ConfigError(f"sweep.boundary_tau_at_h must be a sample period in (0, duration] s, got {tau_at_h!r}")
+        raise GridError(f"sweep.boundary_tau_at_h must be a sample period in (0, duration] s, got {tau_at_h!r}")
     if boundaries and h_at_tau is not None and not (math.isfinite(h_at_tau) and h_at_tau >= 0.0):
-        raise ConfigError(f"sweep.boundary_h_at_tau must be a latency >= 0 s, got {h_at_tau!r}")
+        raise GridError(f"sweep.boundary_h_at_tau must be a latency >= 0 s, got {h_at_tau!r}")
     timings: dict = {}
     t0 = time.perf_counter()
     t_end = max(n_samples(duration, h) * h for h in hs)

@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from dstr.analysis import closed_loop_metrics
-from dstr.config import Config
-from dstr.system import build_system
+from typing import TYPE_CHECKING
+
+from study.metrics import closed_loop_metrics
+from study.system import build_system
+
+if TYPE_CHECKING:
+    from dstr.config import Config
 
 __all__ = ["realtime_summary", "realtime_report", "pct"]
 
@@ -25,7 +29,7 @@ def pct(v, q) -> float | None:
     return float(np.percentile(v, q)) if v.size else None
 
 
-def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare: bool = True) -> dict:
+def realtime_summary(cfg: "Config", plant: dict | None, ctrl: dict | None, compare: bool = True) -> dict:
     """Timing and tracking figures of a real-time run (the DESIGN's field names plus timing)."""
     from controller.realtime import LOG_COLUMNS
 
@@ -75,7 +79,7 @@ def realtime_summary(cfg: Config, plant: dict | None, ctrl: dict | None, compare
         out.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                     "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": int(L.shape[0])})
         if compare and out["latency_p50_s"] is not None:
-            from dstr.sampled import run_single
+            from study.sampled import run_single
 
             tau_eq = cfg.simulation.tau + 0.0  # injected latency is inside the measured one already
             tau_eq = max(out["latency_p50_s"], tau_eq)

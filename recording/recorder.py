@@ -3,7 +3,7 @@
 It stays off the control loop: it only listens. configure (transport, MCAP
 writer, metadata) -> run (receive -> decode -> write; flush a chunk every
 ``flush_s``) -> close (finalise the file on SIGINT/SIGTERM or when idle).
-After a SIGKILL the file has no footer, and :func:`dstr.mcaplog.read_log`
+After a SIGKILL the file has no footer, and :func:`recording.mcaplog.read_log`
 recovers every message up to the last flushed chunk.
 
 Frames that fail decoding, whose kind does not belong on the channel they
@@ -28,8 +28,8 @@ from pathlib import Path
 from bus.codec import Actuation, End, Measurement, Telemetry, decode, run_tag_for
 from bus.errors import CodecError
 from bus.transport import Channel, open_transport
-from dstr.config import Config, config_to_dict
-from dstr.mcaplog import LogWriter, versions
+from recording.mcaplog import LogWriter, versions
+from recording.results import load_result, save_result_dict
 
 __all__ = ["run_recorder", "frame_json"]
 
@@ -61,9 +61,22 @@ def frame_json(msg, h: float) -> tuple[str, bytes]:
     raise TypeError(t)
 
 
-def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | None,
-                 flush_s: float = 0.05) -> int:
-    """Record every frame of run ``run_id`` into ``log_path`` until stopped or idle."""
+def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out: str | None,
+                 flush_s: float = 0.05, on_loop_end=None) -> int:
+    """Record every frame of run ``run_id`` into ``log_path`` until stopped or idle.
+
+    Parameters
+    ----------
+    cfg : dstr.config.Config
+        The run's config (read by attribute).
+    cfg_dict : dict
+        The same config as plain data, stored in the log's ``dstr.config`` record.
+    settings : bus.settings.TransportSettings
+        The recorder's transport endpoints.
+    on_loop_end : callable, optional
+        Called once the recording loop has ended, before the file is finalised
+        (the process shell makes late stop signals harmless there).
+    """
     _lower_priority()
     stop = {"flag": False}
 
@@ -74,7 +87,7 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
     signal.signal(signal.SIGINT, handler)
     tag = run_tag_for(run_id)
     h = cfg.simulation.h
-    from dstr.system import n_samples
+    from study.system import n_samples
 
     # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last sample)
     max_seq = n_samples(cfg.simulation.duration, h) + 1 if cfg.run.mode == "lockstep" else None
@@ -89,7 +102,7 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
     idle_limit = max(3.0 * cfg.run.peer_timeout_s, 10.0)
     w = LogWriter(log_path)
     try:
-        w.metadata("dstr.config", {"config": json.dumps(config_to_dict(cfg))})
+        w.metadata("dstr.config", {"config": json.dumps(cfg_dict)})
         w.metadata("dstr.run", {"run_id": run_id, "transport": cfg.transport.kind, "mode": cfg.run.mode,
                                 "h": repr(h), "tau": repr(cfg.simulation.tau),
                                 "duration": repr(cfg.simulation.duration),
@@ -159,9 +172,8 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
                     last_flush = time.monotonic()
-            from dstr.processes import ignore_stop_signals
-
-            ignore_stop_signals()  # the loop has ended; a late signal must not kill the finalising
+            if on_loop_end is not None:
+                on_loop_end()  # the loop has ended; a late signal must not kill the finalising
             # Finalise the file (and hand back the result) before the bus is closed: a transport
             # that is slow to close must not cost the log its summary if the launcher loses
             # patience and kills us.
@@ -169,8 +181,6 @@ def run_recorder(cfg: Config, settings, run_id: str, log_path: str, out: str | N
             _store_realtime_timing(w, out)
             w.close()
             if out:
-                from dstr.processes import save_result_dict
-
                 save_result_dict(out, {"status": "complete", "counts": w.counts, "rejected": rejected,
                                        "log": str(log_path)})
     finally:
@@ -260,8 +270,6 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
     if not out:
         return
     import numpy as np
-
-    from dstr.processes import load_result
 
     run_dir = Path(out).parent
     c, p = run_dir / "controller.npz", run_dir / "plant.npz"

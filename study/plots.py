@@ -14,7 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm, SymLogNorm
 from matplotlib.figure import Figure
 
-from dstr.sweep import SweepResult
+from study.sweep import SweepResult
 
 __all__ = ["PLOT_FILES", "plot_heatmap", "plot_departure", "plot_max_dV", "write_plots"]
 
@@ -86,7 +86,7 @@ def plot_departure(res: SweepResult, path: Path) -> Path:
     """Log-log departure from the continuous trajectory against h, one line per tau.
 
     Left: sup_k |e_k - e_c(t_k)|; right: |theta_N - theta_c(t_N)|; the tau = 0
-    fits of :func:`dstr.sweep.sweep_orders` drawn with their slopes.
+    fits of :func:`study.sweep.sweep_orders` drawn with their slopes.
     """
     fig = Figure(figsize=(11, 4.4))
     axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]

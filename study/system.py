@@ -1,7 +1,9 @@
-"""Composition root: build the regulator, the plant and the analysis quantities from a config.
+"""The system a study runs: the regulator, the plant and the analysis quantities, from a config.
 
-Only this package (``dstr``) holds both sides of the loop; the controller is
-built from the design quantities alone.
+This module (and the studies that use it) holds both sides of the loop, as
+validation does; the controller itself is built from the design quantities
+alone. The config is :class:`dstr.config.Config`; it is read by attribute, so
+nothing here imports the composition root.
 """
 
 from __future__ import annotations
@@ -11,15 +13,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.command import Command
+from typing import TYPE_CHECKING
+
+from controller.command import SEED_MULTISINE, Command
 from controller.design import STRDesign
 from controller.kernel import DirectSTR
-from dstr.analysis import theta_star
-from dstr.config import Config, command_from_config
+from study.metrics import theta_star
 from plant_sim.exact import ExactPlant
 from plant_sim.plant import Plant
 
-__all__ = ["System", "build_system", "n_samples"]
+if TYPE_CHECKING:
+    from dstr.config import Config
+
+__all__ = ["System", "build_system", "design_from_config", "command_from_config", "n_samples"]
 
 
 def n_samples(duration: float, h: float) -> int:
@@ -45,7 +51,7 @@ class System:
         Gamma^-1 (for V).
     """
 
-    cfg: Config
+    cfg: "Config"
     design: STRDesign
     plant: Plant
     command: Command
@@ -100,4 +106,17 @@ def build_system(cfg: Config, gamma_scale: float = 1.0) -> System:
     return System(cfg, design, plant, command_from_config(cfg.command), ts, np.linalg.inv(design.Gamma))
 
 
-__all__.append("design_from_config")
+def command_from_config(c) -> Command:
+    """The :class:`controller.command.Command` a ``[command]`` table describes."""
+
+    sines = tuple(tuple(float(v) for v in t) for t in c.sines)
+    if c.kind == "sines" and not sines:
+        raise ValueError("command.sines must list [amplitude, omega, phase] terms when command.kind = 'sines'")
+    return Command(
+        kind=c.kind,
+        amplitude=c.amplitude,
+        offset=c.offset,
+        t0=c.t0,
+        period=c.period,
+        sines=sines if sines else SEED_MULTISINE,
+    )

@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
-from dstr.analysis import closed_loop_metrics
-from dstr.cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, emit
-from dstr.config import config_from_dict, validate
-from dstr.mcaplog import LogArrays, log_arrays, read_log
-from dstr.system import build_system
+from recording.mcaplog import LogArrays, LogData, log_arrays
+from study.metrics import closed_loop_metrics
+from study.system import build_system
 
-__all__ = ["cmd_report", "latency_stats", "report_log"]
+__all__ = ["latency_stats", "report_log", "report_text", "write_csv", "write_plots", "END_STATUS_NAMES"]
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -46,14 +43,18 @@ def _hops(a: LogArrays) -> dict:
     return out
 
 
-def report_log(path) -> tuple[dict, object, LogArrays, np.ndarray]:
-    """Analyse a log: (summary dict, system, arrays, V)."""
-    L = read_log(path)
-    cfg_d = L.config
-    if cfg_d is None:
-        raise ValueError(f"{path}: no dstr.config metadata record (not a dstr log, or truncated before it)")
-    cfg = config_from_dict(cfg_d)
-    validate(cfg)
+def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarray]:
+    """Analyse a read log: (summary dict, system, arrays, V).
+
+    Parameters
+    ----------
+    L : LogData
+        From :func:`recording.mcaplog.read_log`.
+    cfg : dstr.config.Config
+        The run's config, rebuilt from the log's ``dstr.config`` record and validated.
+    path : str or Path
+        The log's path (named in the summary).
+    """
     sys_ = build_system(cfg)
     a = log_arrays(L)
     summary = {
@@ -118,7 +119,7 @@ def _count(items) -> dict:
 
 def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
     """The seed's CSV format from a log."""
-    from dstr.continuous import CSV_HEADER
+    from study.continuous import CSV_HEADER
 
     t = np.arange(a.n) * sys_.h
     e = a.x - a.xm
@@ -196,46 +197,32 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None) -
     return files
 
 
-def cmd_report(args: argparse.Namespace) -> int:
-    if not Path(args.log).is_file():
-        print(f"dstr report: log not found: {args.log}", file=__import__("sys").stderr)
-        return EXIT_USAGE
-    summary, sys_, a, V = report_log(args.log)
-    if args.csv and a.n:
-        write_csv(args.csv, sys_, a, V)
-        summary["csv"] = args.csv
-    if args.plots and a.n:
-        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"))
-
-    def human() -> str:
-        s = summary
-        lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
-                 f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of {s['expected_samples']}",
-                 f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
-        lines.append("  rejected frames in the log, by reason: "
-                     + (", ".join(f"{k} {v}" for k, v in sorted(s["rejected"].items())) or "none"))
-        if s["end_status"] is not None:
-            lines.append(f"  END status {s['end_status']} ({s['end_status_name'] or 'abort'})")
-        out = s["outcome"]
-        if out:
-            st = ", ".join(f"{r} {v}" for r, v in out.get("status", {}).items())
-            ex = ", ".join(f"{r} {v}" for r, v in out.get("exits", {}).items())
-            lines.append(f"  run outcome: {st} (exits: {ex})"
-                         + (f", interrupted by {out['interrupted_by']}" if out.get("interrupted_by") else ""))
-            for role, msg in out.get("messages", {}).items():
-                lines.append(f"    {role}: {msg}")
-            for role, c in s["counters"].items():
-                lines.append(f"  frames rejected/ignored by the {role}: "
-                             + (", ".join(f"{k} {v}" for k, v in sorted(c.items())) or "none"))
-        if "theta_final" in s:
-            lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
-                      "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),
-                      "  Max sampled increase of V: " + ("n/a" if s["max_dV"] is None else f"{s['max_dV']:.6e}")]
-            for hop, st in s["latency"].items():
-                if st["n"]:
-                    lines.append(f"  latency {hop:<24} p50 {st['p50_s'] * 1e6:8.1f} us  p99 {st['p99_s'] * 1e6:8.1f} us"
-                                 f"  max {st['max_s'] * 1e6:8.1f} us")
-        return "\n".join(lines)
-
-    emit(summary, args.json, human)
-    return EXIT_OK if a.n else EXIT_FAIL
+def report_text(s: dict) -> str:
+    """The human summary of :func:`report_log`'s dict."""
+    lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
+             f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of {s['expected_samples']}",
+             f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
+    lines.append("  rejected frames in the log, by reason: "
+                 + (", ".join(f"{k} {v}" for k, v in sorted(s["rejected"].items())) or "none"))
+    if s["end_status"] is not None:
+        lines.append(f"  END status {s['end_status']} ({s['end_status_name'] or 'abort'})")
+    out = s["outcome"]
+    if out:
+        st = ", ".join(f"{r} {v}" for r, v in out.get("status", {}).items())
+        ex = ", ".join(f"{r} {v}" for r, v in out.get("exits", {}).items())
+        lines.append(f"  run outcome: {st} (exits: {ex})"
+                     + (f", interrupted by {out['interrupted_by']}" if out.get("interrupted_by") else ""))
+        for role, msg in out.get("messages", {}).items():
+            lines.append(f"    {role}: {msg}")
+        for role, c in s["counters"].items():
+            lines.append(f"  frames rejected/ignored by the {role}: "
+                         + (", ".join(f"{k} {v}" for k, v in sorted(c.items())) or "none"))
+    if "theta_final" in s:
+        lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
+                  "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),
+                  "  Max sampled increase of V: " + ("n/a" if s["max_dV"] is None else f"{s['max_dV']:.6e}")]
+        for hop, st in s["latency"].items():
+            if st["n"]:
+                lines.append(f"  latency {hop:<24} p50 {st['p50_s'] * 1e6:8.1f} us  p99 {st['p99_s'] * 1e6:8.1f} us"
+                             f"  max {st['max_s'] * 1e6:8.1f} us")
+    return "\n".join(lines)

@@ -14,8 +14,8 @@ from scipy.integrate import solve_ivp
 
 from controller.kernel import build_coefficients, controller_rhs
 from controller.command import command_value
-from dstr.analysis import Metrics, lyapunov_series, metrics_from_trajectory
-from dstr.system import System, n_samples
+from study.metrics import Metrics, lyapunov_series, metrics_from_trajectory
+from study.system import System, n_samples
 from plant_sim.plant import plant_rhs
 
 __all__ = ["Trajectory", "closed_loop_rhs", "simulate_continuous", "CSV_HEADER", "write_seed_csv"]

@@ -24,8 +24,8 @@ from numba import njit, prange
 
 from controller.command import command_value
 from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_step
-from dstr.analysis import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
-from dstr.system import System, design_from_config, n_samples
+from study.metrics import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
+from study.system import System, design_from_config, n_samples
 from plant_sim.exact import NPCOEF, build_plant_coefficients, plant_step
 
 __all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES",
@@ -268,7 +268,7 @@ def run_single(sys: System, h: float | None = None, tau: float | None = None, du
     Parameters
     ----------
     sys : System
-        From :func:`dstr.system.build_system`.
+        From :func:`study.system.build_system`.
     h, tau, duration : float, optional
         Sample period, latency, horizon (s); default from the config.
     gamma_scale : float

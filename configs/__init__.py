@@ -1,0 +1,1 @@
+"""The shipped configs (package data): `dstr configs` lists them, `--config NAME` loads one."""

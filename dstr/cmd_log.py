@@ -1,0 +1,89 @@
+"""`dstr report LOG.mcap` and `dstr replay LOG.mcap`: the commands around :mod:`recording`.
+
+A path that is not a dstr log (missing, empty, not MCAP, no ``dstr.config``
+record, or a logged config that no longer validates) is bad input: one line that
+names the file and the problem, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from dstr.config import ConfigError, config_from_dict, validate
+from dstr.output import EXIT_FAIL, EXIT_OK, EXIT_USAGE, emit
+
+__all__ = ["cmd_report", "cmd_replay", "load_log", "LogInputError"]
+
+
+class LogInputError(ValueError):
+    """A file given as a log that cannot be read as one (the message names file and problem)."""
+
+
+def load_log(path: str):
+    """Read a dstr MCAP log and its validated config: ``(LogData, Config)``.
+
+    Raises
+    ------
+    LogInputError
+        The file is missing, empty, not MCAP, or has no usable ``dstr.config`` record.
+    """
+    from pathlib import Path
+
+    from recording.mcaplog import read_log
+
+    p = Path(path)
+    if not p.is_file():
+        raise LogInputError(f"{path}: log not found")
+    if p.stat().st_size == 0:
+        raise LogInputError(f"{path}: empty file, not an MCAP log")
+    with open(p, "rb") as f:
+        magic = f.read(8)
+    if magic != b"\x89MCAP0\r\n":
+        raise LogInputError(f"{path}: not an MCAP file (no MCAP magic at its start)")
+    L = read_log(p)
+    try:
+        d = L.config
+    except ValueError as exc:
+        raise LogInputError(f"{path}: its dstr.config record is not valid JSON ({exc})") from None
+    if d is None:
+        why = f" (the file ends early: {L.error})" if L.error else ""
+        raise LogInputError(f"{path}: no dstr.config metadata record, so not a dstr log{why}")
+    try:
+        cfg = config_from_dict(d)
+        validate(cfg)
+    except ConfigError as exc:
+        raise LogInputError(f"{path}: its logged config is not valid: {exc}") from None
+    return L, cfg
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from recording.report import report_log, report_text, write_csv, write_plots
+
+    try:
+        L, cfg = load_log(args.log)
+    except LogInputError as exc:
+        print(f"dstr report: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    summary, sys_, a, V = report_log(L, cfg, args.log)
+    if args.csv and a.n:
+        write_csv(args.csv, sys_, a, V)
+        summary["csv"] = args.csv
+    if args.plots and a.n:
+        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"))
+    emit(summary, args.json, lambda: report_text(summary))
+    return EXIT_OK if a.n else EXIT_FAIL
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from recording.replay import replay_log, replay_text
+
+    try:
+        L, cfg = load_log(args.log)
+    except LogInputError as exc:
+        print(f"dstr replay: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    res = replay_log(L, cfg)
+    res["log"] = args.log
+    emit(res, args.json, lambda: replay_text(res))
+    return EXIT_OK if res["ok"] else EXIT_FAIL
