@@ -70,7 +70,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         write_csv(args.csv, sys_, a, V)
         summary["csv"] = args.csv
     if args.plots and a.n:
-        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"))
+        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), summary["run"].get("run_id") or args.log)
     emit(summary, args.json, lambda: report_text(summary))
     return EXIT_OK if a.n else EXIT_FAIL
 

@@ -139,7 +139,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if not args.no_plots:
         from study.plots import write_plots
 
-        plots = write_plots(res, out)
+        plots = write_plots(res, out, config_name=args.config or "default")
     obj = res.to_json()
     obj.update({"config": args.config, "out": str(out), "csv": str(out / "sweep.csv"),
                 "json": str(out / "sweep.json"), "plots": plots,

@@ -128,71 +128,120 @@ def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
     np.savetxt(path, cols, delimiter=",", header=CSV_HEADER, comments="", fmt="%.17g")
 
 
-def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None) -> list[str]:
-    """PNG plots: states, tracking error, gains with theta*, V, latency histogram."""
+def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
+                config_name: str | None = None) -> list[str]:
+    """PNG plots: states, tracking error, gains with theta*, V, latency histogram.
+
+    ``config_name`` names the run in every title, with its h and tau (`dstr report`
+    passes the run id, or the log's file name); None: no such suffix.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    def g(v: float) -> str:  # 3 significant figures, plain notation
+        return f"{float(f'{v:.3g}'):g}" if v else "0"
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = np.arange(a.n) * sys_.h
     files = []
+    suffix = (f"\nrun: {config_name}, h = {g(sys_.h * 1e3)} ms, tau = {g(sys_.tau * 1e3)} ms"
+              if config_name else "")  # a title's second line
+
+    def fig_ax(*shape, size, **kw):
+        return plt.subplots(*shape, figsize=size, layout="constrained", **kw)
 
     def save(fig, name):
         p = out / name
-        fig.tight_layout()
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(str(p))
 
-    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    fig, ax = fig_ax(2, 1, size=(8, 5.2), sharex=True)
     for i in range(2):
         ax[i].plot(t, a.x[:, i], label=f"plant x{i + 1}")
-        ax[i].plot(t, a.xm[:, i], "--", label=f"model xm{i + 1}")
-        ax[i].legend(loc="upper right")
+        ax[i].plot(t, a.xm[:, i], "--", label=f"reference model xm{i + 1}")
+        ax[i].set_ylabel(f"x{i + 1}, xm{i + 1}")
+        ax[i].legend(loc="upper right", fontsize=8)
         ax[i].grid(True)
-    ax[1].set_xlabel("t (s)")
+    ax[1].set_xlabel("t [s]")
+    fig.suptitle("Plant states x and reference-model states xm" + suffix, fontsize=10)
     save(fig, "states.png")
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+
+    fig, ax = fig_ax(size=(8, 3.6))
     e = a.x - a.xm
-    ax.plot(t, e[:, 0], label="e1")
-    ax.plot(t, e[:, 1], label="e2")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("tracking error")
+    ax.plot(t, e[:, 0], label="e1 = x1 - xm1")
+    ax.plot(t, e[:, 1], label="e2 = x2 - xm2")
+    ax.axhline(0.0, color="0.3", lw=0.6)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("tracking error e1, e2")
+    ax.set_title("Tracking error e = x - xm" + suffix, fontsize=10)
     ax.grid(True)
-    ax.legend()
+    ax.legend(loc="upper right", fontsize=8)
     save(fig, "tracking_error.png")
-    fig, ax = plt.subplots(figsize=(8, 4))
-    names = ("theta1_hat", "theta2_hat", "theta_r_hat")
+
+    fig, ax = fig_ax(size=(8.8, 4))
+    names = (r"$\hat\theta_1$", r"$\hat\theta_2$", r"$\hat\theta_r$")
+    stars = (r"$\theta_1^*$", r"$\theta_2^*$", r"$\theta_r^*$")
+    handles = []
     for i in range(3):
         (ln,) = ax.plot(t, a.theta[:, i], label=names[i])
-        ax.axhline(sys_.theta_star[i], color=ln.get_color(), ls=":", lw=1)
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("gain (dotted: theta*)")
+        ts = float(sys_.theta_star[i])
+        ax.axhline(ts, color=ln.get_color(), ls=":", lw=1.3)
+        handles += [ln, Line2D([], [], color=ln.get_color(), ls=":", lw=1.3, label=f"{stars[i]} = {ts:.4g}")]
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(r"gain $\theta$")
+    ax.set_title("Adaptive gains (solid) and ideal gains theta* (dotted)" + suffix, fontsize=10)
     ax.grid(True)
-    ax.legend()
+    fig.legend(handles=handles, loc="outside right center", fontsize=9)
     save(fig, "gains.png")
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+
+    fig, ax = fig_ax(size=(8, 3.6))
     ax.plot(t, V)
-    ax.set_xlabel("t (s)")
+    ax.set_xlabel("t [s]")
     ax.set_ylabel("V")
+    ax.set_title(r"Lyapunov function $V = e^T P e + |b|\,\tilde\theta{}^T \Gamma^{-1} \tilde\theta$,"
+                 r" $\tilde\theta = \hat\theta - \theta^*$" + suffix, fontsize=10)
     ax.grid(True)
     save(fig, "lyapunov.png")
+
     meas_send = np.array([m["send_ns"] for m in a.meas], dtype=np.int64)
     recv = np.array([m["meas_recv_ns"] for m in a.act], dtype=np.int64)
     act_send = np.array([m["send_ns"] for m in a.act], dtype=np.int64)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for lab, v in (("plant->controller", recv - meas_send), ("controller in->out", act_send - recv),
-                   ("sensor->actuation sent", act_send - meas_send)):
-        us = v * 1e-3
-        if us.size:
-            ax.hist(us, bins=100, range=(0, float(np.percentile(us, 99.5)) * 1.2 + 1), histtype="step", label=lab)
-    ax.set_xlabel("latency (us)")
-    ax.set_ylabel("samples")
-    ax.legend()
-    ax.grid(True)
+    series = [(lab, key, (v * 1e-3)[np.isfinite(v * 1e-3)]) for lab, key, v in (
+        ("plant -> controller", "plant_to_controller", recv - meas_send),
+        ("controller in -> out", "controller_in_to_out", act_send - recv),
+        ("sensor -> actuation sent", "sensor_to_actuator_send", act_send - meas_send))]
+    hi_us = max((float(np.percentile(us, 99.5)) * 1.2 for _, _, us in series if us.size), default=1.0) + 1.0
+    unit, scale = ("ms", 1e-3) if hi_us > 5000.0 else ("µs", 1.0)
+    bins = np.linspace(0.0, hi_us * scale, 121)
+    fig, ax = fig_ax(size=(8.4, 3.8))
+    beyond = []
+    for lab, key, us in series:
+        if not us.size:
+            continue
+        st = (hops or {}).get(key) or {}
+        if st.get("p50_s") is not None:
+            lab += f"  (p50 {g(st['p50_s'] * 1e6 * scale)}, p99 {g(st['p99_s'] * 1e6 * scale)} {unit})"
+        ax.hist(us * scale, bins=bins, histtype="step", label=lab)
+        n_out = int(np.count_nonzero(us > hi_us))
+        if n_out:
+            mx = float(us.max())
+            beyond.append(f"{n_out} {lab.split('  ')[0]} (max {g(mx * 1e-3)} ms)" if mx > 1e4 else
+                          f"{n_out} {lab.split('  ')[0]} (max {g(mx * scale)} {unit})")
+    ax.set_yscale("log")
+    ax.set_xlim(0.0, bins[-1])
+    ax.set_xlabel(f"latency [{unit}]")
+    ax.set_ylabel("samples per bin")
+    ax.set_title("Latency per sample, by hop" + suffix, fontsize=10)
+    if beyond:
+        ax.text(0.99, 0.60, "samples beyond the axis (1.2 x the largest p99.5):\n" + "\n".join(beyond), transform=ax.transAxes,
+                ha="right", va="top", fontsize=7, color="0.25")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(True, which="major")
     save(fig, "latency.png")
     return files
 

@@ -1,0 +1,98 @@
+"""Plots worth putting in a report: files written, tau lines read off a colorbar, rounded ticks,
+diverged cells marked, titles naming the config. Synthetic data (no sweep is run): fast."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recording.mcaplog import LogArrays
+from recording.report import write_plots as write_report_plots
+from study.metrics import Metrics
+from study.plots import PLOT_FILES, figure_departure, figure_heatmap, figure_max_dV, fmt_sig, write_plots
+from study.sweep import SweepResult, SweepRow
+
+HS = (0.002, 1 / 150, 0.0933333, 0.5)  # ticks "2", "6.67", "93.3", "500"
+TAUS = (0.0, 1 / 15, 0.3)  # ticks "0", "66.7", "300"
+
+
+@pytest.fixture(scope="module")
+def res() -> SweepResult:
+    rows = []
+    for h in HS:
+        for tau in TAUS:
+            div = h == 0.5 or (tau == 0.3 and h > 0.05)
+            dep = None if div else (1.5 * h + tau) * (1 + tau)
+            m = Metrics(tail_rms_e1=None if div else 0.1 + h + tau, max_dV=None if div else (tau - 0.01) * h,
+                        sum_pos_dV=None, theta_final=[0.0, 0.0, 0.0], diverged=div, steps=10, V0=1.0, VT=0.5,
+                        sup_dep_e=dep)
+            rows.append(SweepRow(h, tau, m, dep_theta=dep))
+    fit = {"order": 1.0, "coefficient": 1.5, "h_min": 0.002, "h_max": 0.0933333, "n": 3}
+    return SweepResult(HS, TAUS, 10.0, rows, {"sup_dep_e": fit, "dep_theta": fit, "max_dV": None}, {}, {}, {})
+
+
+def _texts(items) -> list[str]:
+    return [t.get_text() for t in items]
+
+
+def test_fmt_sig_rounds_to_three_figures_without_exponents():
+    assert [fmt_sig(v) for v in (93.3333, 6.66667, 0.0, 0.5, 1000.0, 1234.5, 0.0123456, 2.5)] == \
+        ["93.3", "6.67", "0", "0.5", "1000", "1234", "0.0123", "2.5"]
+
+
+def test_write_plots_writes_the_four_files(res, tmp_path):
+    paths = write_plots(res, tmp_path / "p", config_name="sweep")
+    assert paths == [str(tmp_path / "p" / f) for f in PLOT_FILES]
+    for p in paths:
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n", p
+
+
+def test_departure_lines_are_read_off_a_tau_colorbar(res):
+    fig = figure_departure(res, config_name="sweep")
+    assert len(fig.axes) == 3  # two panels and the colorbar
+    cbar = fig.axes[2]
+    assert cbar.get_ylabel() == "latency tau [ms]"
+    assert _texts(cbar.get_yticklabels()) == ["0", "66.7", "300"]
+    assert "(config: sweep, T = 10 s)" in fig._suptitle.get_text()
+    for ax in fig.axes[:2]:
+        assert ax.get_xlabel() == "sample period h [ms]" and ax.get_ylabel()
+        legend = _texts(ax.get_legend().get_texts())
+        assert not any("tau = 66.7" in t for t in legend)  # no legend entry per tau
+        assert any("diverged" in t for t in legend)
+        colours = {tuple(ln.get_color()) for ln in ax.get_lines() if ln.get_linestyle() == "-"}
+        assert len(colours) == 3  # one colour per tau
+
+
+def test_max_dV_plot_has_a_tau_colorbar(res):
+    fig = figure_max_dV(res, config_name=None)
+    assert len(fig.axes) == 2 and fig.axes[1].get_ylabel() == "latency tau [ms]"
+    assert "config:" not in fig.axes[0].get_title()
+
+
+@pytest.mark.parametrize("key", ("tail_rms_e1", "max_dV"))
+def test_heatmap_ticks_units_and_diverged_cells(res, key):
+    fig = figure_heatmap(res, key, config_name="sweep")
+    ax = fig.axes[0]
+    assert _texts(ax.get_xticklabels()) == ["2", "6.67", "93.3", "500"]
+    assert _texts(ax.get_yticklabels()) == ["0", "66.7", "300"]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("sample period h [ms]", "latency tau [ms]")
+    assert "config: sweep, T = 10 s" in ax.get_title()
+    n_div = sum(r.metrics.diverged for r in res.rows)
+    assert sum(t.get_text() == "div" for t in ax.texts) == n_div == 4
+    assert sum(p.get_hatch() == "///" for p in ax.patches) == n_div
+    assert any("diverged" in t for lg in fig.legends for t in _texts(lg.get_texts()))
+    assert fig.axes[1].get_ylabel()  # the colorbar says what it measures
+
+
+def test_report_plots_are_written(seed_sys, tmp_path):
+    n = 200
+    t = np.arange(n) * seed_sys.h
+    x = np.c_[np.sin(t), np.cos(t)]
+    send = 1_000_000 * np.arange(n)
+    meas = [{"send_ns": int(s)} for s in send]
+    act = [{"send_ns": int(s) + 300_000 + 1000 * (k % 7), "meas_recv_ns": int(s) + 150_000} for k, s in enumerate(send)]
+    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)) + t[:, None], meas, act, [], send)
+    files = write_report_plots(tmp_path, seed_sys, a, np.exp(-t), None, config_name="run-1")
+    assert [f.rsplit("/", 1)[-1] for f in files] == ["states.png", "tracking_error.png", "gains.png",
+                                                     "lyapunov.png", "latency.png"]
