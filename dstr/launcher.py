@@ -36,14 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from study.metrics import Metrics, closed_loop_metrics
-from dstr.output import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, emit
-from dstr.config import Config, config_to_dict, load_config, with_overrides
+from dstr.output import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_LOG_INCOMPLETE, EXIT_OK, emit
+from dstr.config import Config, ConfigError, config_to_dict, load_config, with_overrides
 from dstr.endpoints import dump_plan, plan_endpoints
 from dstr.processes import OffLoopCpu
+from dstr.summary import outcome_json, realtime_report, summary_text
 from recording.results import load_result
 from study.system import build_system
 
-__all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise", "summary_text",
+__all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise",
            "install_signal_handlers"]
 
 
@@ -87,6 +88,10 @@ class RunOutcome:
     controller: dict | None = None
     recorder: dict | None = None
     first_failure: str | None = None
+    #: True when the log holds every frame the loop sent; None when no log was recorded
+    log_complete: bool | None = None
+    #: frames the log misses, per channel: ranges [first, last] of sequence numbers
+    log_missing: dict = field(default_factory=dict)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -300,8 +305,7 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             on_plan(run_id, plan)
         log_path = None
         if record:
-            Path(cfg.run.log_dir).mkdir(parents=True, exist_ok=True)
-            log_path = log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap")
+            log_path = check_log_path(log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap"))
         order = (["record"] if record else []) + ["controller", "plant"]
         for role in order:
             out = run_dir / f"{role}.npz"
@@ -352,6 +356,21 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             shutil.rmtree(run_dir, ignore_errors=True)
 
 
+def check_log_path(path: str) -> str:
+    """The log path, once its directory exists and takes a file; else :class:`ConfigError`
+    naming the path (so a run never starts whose log cannot be written)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"--log / run.log_dir: {path} is a directory, not a log file path")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".dstr-write-test-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"--log / run.log_dir: cannot write the log {path}: {exc.strerror or exc}") from None
+    return str(p)
+
+
 def _messages(run_dir: Path, procs: dict, files: dict, exits: dict, res: dict) -> dict:
     """Last stderr lines of every child that failed or said something; names a killed one."""
     msgs = {}
@@ -379,6 +398,7 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
         return
     out: dict = {"exits": {r: exits.get(r) for r in ("plant", "controller") if r in exits},
                  "status": {}, "messages": {}, "counters": {}}
+    sent: dict = {}
     if interrupted:
         out["interrupted_by"] = interrupted
     for role in ("plant", "controller"):
@@ -395,6 +415,9 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
         if d.get("message"):
             out["messages"][role] = d["message"]
         out["counters"][role] = d.get("counters") or {}
+        sent.update(sent_frames(role, d))
+    if sent:
+        out["expected"] = sent
     target = run_dir / "record.npz.outcome.json"
     tmp = run_dir / "record.npz.outcome.json.tmp"
     try:
@@ -404,23 +427,86 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
         pass
 
 
-def _finalise_recorder(rec: subprocess.Popen, result: Path | None = None, timeout: float = 30.0) -> int:
-    """SIGINT the recorder and wait for it; SIGKILL after ``timeout``, or 5 s after it wrote
-    its result (it finalises the log before that, so only a hung bus close is cut short)."""
+#: The launcher waits for the recorder while its progress file grows; a recorder that writes
+#: nothing new for this long is hung, not slow [s], and is killed (its log keeps what it flushed).
+RECORDER_STALL_S = 20.0
+#: Whatever the progress, a finalising recorder is killed after this long [s].
+RECORDER_MAX_S = 1800.0
+
+
+def _finalise_recorder(rec: subprocess.Popen, result: Path | None = None, stall_s: float = RECORDER_STALL_S,
+                       max_s: float = RECORDER_MAX_S) -> int:
+    """SIGINT the recorder and wait for it while it makes progress on its backlog.
+
+    Progress is the frame count in ``<result>.progress`` (written at every chunk
+    flush) or the appearance of its result file. No progress for ``stall_s``, or
+    ``max_s`` in all, and it is killed; once it has written its result (the log is
+    finalised then) only a hung bus close is left, and it gets 5 s for that.
+    """
+    from recording.recorder import read_progress
+
     if rec.poll() is None:
-        rec.send_signal(signal.SIGINT)  # finalise the MCAP file
-        end = time.monotonic() + timeout
+        rec.send_signal(signal.SIGINT)  # drain, then finalise the MCAP file
+        start = last_change = time.monotonic()
+        last = read_progress(result) if result is not None else None
         done_at = None
         while rec.poll() is None:
             now = time.monotonic()
-            if done_at is None and result is not None and result.exists():
-                done_at = now
-            if now >= end or (done_at is not None and now - done_at > 5.0):
+            if result is not None:
+                cur = read_progress(result)
+                if cur != last:
+                    last, last_change = cur, now
+                if done_at is None and result.exists():
+                    done_at = now
+            if now - start >= max_s or (done_at is None and now - last_change > stall_s) or (
+                    done_at is not None and now - done_at > 5.0):
                 rec.kill()
                 break
             time.sleep(0.02)
         rec.wait(timeout=10)
     return rec.returncode
+
+
+def _log_completeness(plant: dict | None, ctrl: dict | None, rec: dict | None, msgs: dict) -> tuple[bool, dict]:
+    """Whether the log holds every frame the loop sent, and the ranges it misses per channel.
+
+    The recorder's own verdict when it had the loop's counts; after a disk failure,
+    everything from the first sample not on disk; a recorder that left no result
+    (killed) has a readable prefix whose extent only `dstr report` can tell.
+    """
+    from recording.seqranges import missing_ranges
+
+    sent = {}
+    for role, res in (("plant", plant), ("controller", ctrl)):
+        if res:
+            sent.update(sent_frames(role, res))
+    if rec is None:
+        msgs.setdefault("record", "the recorder left no result: the log is a readable prefix "
+                                  "(`dstr report` shows how far it goes)")
+        return False, {}
+    if rec.get("status") == "disk_error":
+        msgs["record"] = rec.get("message", "log write failed")
+        k = int(rec.get("disk_error_at") or 0)
+        have = [[0, k - 1]] if k > 0 else []
+        return False, {ch: m for ch, r in sent.items() if (m := missing_ranges(r, have))}
+    missing = {k: v for k, v in (rec.get("log_missing") or {}).items() if v}
+    return bool(rec.get("log_complete")), missing
+
+
+def sent_frames(role: str, res: dict) -> dict:
+    """The sequence numbers a loop process sent, per channel, as ranges (from its result)."""
+    from recording.seqranges import ranges_of
+
+    if role == "plant" and "meas_send_ns" in res:
+        return {"meas": ranges_of(np.flatnonzero(np.asarray(res["meas_send_ns"]) != 0))}
+    if role == "controller":
+        if "act_send_ns" in res:  # lockstep: one actuation and one telemetry per measurement answered
+            r = ranges_of(np.flatnonzero(np.asarray(res["act_send_ns"]) != 0))
+            return {"act": r, "tele": r}
+        if "log" in res:  # real time: one of each per cycle that ran
+            r = ranges_of(np.flatnonzero(np.isfinite(np.asarray(res["log"])[:, 0])))
+            return {"act": r, "tele": r}
+    return {}
 
 
 def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0) -> dict:
@@ -510,7 +596,9 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     else:
         status = "complete"
     if "record" in exits and exits["record"] not in (0, None) and status == "complete":
-        if rec and rec.get("status") == "complete":
+        if rec and rec.get("status") == "disk_error":
+            pass  # reported as an incomplete log (below), with the sample where the disk failed
+        elif rec and rec.get("status") == "complete":
             msgs.setdefault("record", "")
             msgs["record"] += (f"\nrecorder exited with {exits['record']} after it had finalised the log "
                                "(its bus close hung)")
@@ -525,68 +613,12 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     for name, d in (("plant", plant), ("controller", ctrl)):
         if d and d.get("counters"):
             counters[name] = d["counters"]
+    log_complete, log_missing = None, {}
+    if log_path is not None:
+        log_complete, log_missing = _log_completeness(plant, ctrl, rec, msgs)
     return RunOutcome(run_id, kind, status, exits, msgs, metrics, steps, steps / pw if pw > 0 else 0.0, wall,
-                      counters=counters, log=log_path, plant=plant, controller=ctrl, recorder=rec, **arrays)
-
-
-def outcome_json(o: RunOutcome, sys_) -> dict:
-    """The DESIGN's summary fields for `dstr run --json`."""
-    m = o.metrics
-    return {
-        "run_id": o.run_id,
-        "transport": o.transport,
-        "status": o.status,
-        "theta_star": [float(v) for v in sys_.theta_star],
-        "theta_final": m.theta_final if m else None,
-        "tail_rms_e1": m.tail_rms_e1 if m else None,
-        "max_dV": m.max_dV if m else None,
-        "sum_pos_dV": m.sum_pos_dV if m else None,
-        "diverged": bool(m.diverged) if m else False,
-        "steps": o.steps,
-        "steps_per_s": round(o.steps_per_s, 1),
-        "wall_s": round(o.wall_s, 3),
-        "exits": o.exits,
-        "first_failure": o.first_failure,
-        "messages": o.messages,
-        "counters": o.counters,
-        "log": o.log,
-        "h": sys_.cfg.simulation.h,
-        "tau": sys_.cfg.simulation.tau,
-        "duration": sys_.cfg.simulation.duration,
-    }
-
-
-def summary_text(o: RunOutcome, sys_) -> str:
-    """The human summary of `dstr run` (lockstep)."""
-    m = o.metrics
-    lines = [f"run {o.run_id} over {o.transport}: {o.status}"]
-    for role, code in o.exits.items():
-        lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
-    if o.first_failure:
-        lines.append(f"  first to fail: {o.first_failure}")
-    for role, msg in o.messages.items():
-        for ln in msg.splitlines()[-3:]:
-            lines.append(f"  {role}: {ln}")
-    if m:
-        lines += [
-            "Ideal gains (validation only): " + ", ".join(f"{v:.8f}" for v in sys_.theta_star),
-            "Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in m.theta_final),
-            "Tail RMS of e1 (final quarter): " + ("n/a" if m.tail_rms_e1 is None else f"{m.tail_rms_e1:.9f}"),
-            "Max sampled increase of V: " + ("n/a" if m.max_dV is None else f"{m.max_dV:.6e}"),
-        ]
-    lines.append(f"Steps: {o.steps} in {o.wall_s:.2f} s wall ({o.steps_per_s:,.0f} lockstep steps/s)")
-    if o.counters:
-        lines.append("Frames rejected/ignored, by kind (none reached the controller state or the plant input):")
-        for role, c in o.counters.items():
-            lines.append(f"  {role:<10} " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
-    else:
-        lines.append("Frames rejected/ignored: none")
-    if o.recorder and o.recorder.get("rejected"):
-        lines.append("Recorder: rejected frames logged to /dstr/rejected: "
-                     + ", ".join(f"{k} {v}" for k, v in sorted(o.recorder["rejected"].items())))
-    if o.log:
-        lines.append(f"Log: {o.log}")
-    return "\n".join(lines)
+                      counters=counters, log=log_path, plant=plant, controller=ctrl, recorder=rec, **arrays,
+                      log_complete=log_complete, log_missing=log_missing)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -628,14 +660,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     out = outcome_json(o, sys_)
     if cfg.run.mode == "realtime":
-        from study.realtime_summary import realtime_report
-
         human = realtime_report(cfg, o, out)
     else:
         human = lambda: summary_text(o, sys_)  # noqa: E731
     emit(out, args.json, human)
     if o.status == "complete":
-        return EXIT_OK
+        return EXIT_OK if o.log_complete in (True, None) else EXIT_LOG_INCOMPLETE
     if o.status == "interrupted":
         return EXIT_INTERRUPTED
     return EXIT_FAIL

@@ -10,7 +10,7 @@ import json
 import sys
 from typing import Callable
 
-__all__ = ["EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_INTERRUPTED", "emit"]
+__all__ = ["EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_LOG_INCOMPLETE", "EXIT_INTERRUPTED", "emit"]
 
 #: Success.
 EXIT_OK = 0
@@ -18,6 +18,9 @@ EXIT_OK = 0
 EXIT_FAIL = 1
 #: Bad input (config, arguments, a file that is not a dstr log), before anything starts.
 EXIT_USAGE = 2
+#: The control run completed, but its log misses frames (or could not be written): a job
+#: that relies on the log must not take this for success.
+EXIT_LOG_INCOMPLETE = 3
 #: Interrupted by SIGINT or SIGTERM.
 EXIT_INTERRUPTED = 130
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions"]
+__all__ = ["DiskError", "FLUSH_DELAY_ENV", "TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions"]
 
 TOPICS = {
     "meas": "/dstr/measurement",
@@ -87,6 +87,23 @@ def versions() -> dict:
     return out
 
 
+class DiskError(OSError):
+    """Writing the log failed (disk full, or an I/O error); the message names the first sample
+    that is not on disk (``sample``)."""
+
+    def __init__(self, errno_: int | None, message: str, sample: int) -> None:
+        super().__init__(message)
+        self.errno = errno_
+        self.sample = sample
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+#: Fault injection for tests and drills: seconds each chunk flush sleeps (a slow disk).
+FLUSH_DELAY_ENV = "DSTR_FAULT_LOG_FLUSH_DELAY_S"
+
+
 class LogWriter:
     """MCAP writer with small chunks, flushed on a timer so a SIGKILL loses little.
 
@@ -96,27 +113,64 @@ class LogWriter:
         Output file (a ``.mcap``).
     chunk_size : int
         Chunk size target (bytes).
+
+    Notes
+    -----
+    A write that fails (``ENOSPC``, ``EIO``) raises :class:`DiskError` naming the
+    sample being written; :meth:`abandon` then closes the file as it is, and the
+    stream reader recovers everything up to the last complete chunk. With the
+    environment variable ``DSTR_FAULT_LOG_FLUSH_DELAY_S`` set, every flush first
+    sleeps that long (a slow disk, for drills).
     """
 
     def __init__(self, path, chunk_size: int = 32 * 1024) -> None:
+        import os
+
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.NONE)
-        self._w.start(profile="", library="dstr")
-        self._ids = {}
-        for key, topic in TOPICS.items():
-            sid = self._w.register_schema(SCHEMAS[key]["title"], "jsonschema", json.dumps(SCHEMAS[key]).encode())
-            self._ids[key] = self._w.register_channel(topic, "json", sid, metadata={})
-        self.counts = {k: 0 for k in TOPICS}
         self._closed = False
+        #: messages handed to the writer
+        self.frames = 0
+        #: the first sample (seq) not on disk after a failed write
+        self.first_failed_sample: int | None = None
+        self._seq = -1
+        self._flushed_seq = -1  # the newest seq in a chunk that reached the file
+        self._delay = float(os.environ.get(FLUSH_DELAY_ENV, "0") or 0.0)
+        with self._guard():
+            self._w.start(profile="", library="dstr")
+            self._ids = {}
+            for key, topic in TOPICS.items():
+                sid = self._w.register_schema(SCHEMAS[key]["title"], "jsonschema", json.dumps(SCHEMAS[key]).encode())
+                self._ids[key] = self._w.register_channel(topic, "json", sid, metadata={})
+        self.counts = {k: 0 for k in TOPICS}
+
+    def _guard(self):
+        import contextlib
+        import errno
+
+        @contextlib.contextmanager
+        def guard():
+            try:
+                yield
+            except OSError as exc:
+                if isinstance(exc, DiskError):
+                    raise
+                self.first_failed_sample = self._flushed_seq + 1
+                what = "log disk full" if exc.errno == errno.ENOSPC else f"log write failed ({exc.strerror})"
+                raise DiskError(exc.errno, f"{what} at sample {self.first_failed_sample}: {self.path}",
+                                self.first_failed_sample) from None
+
+        return guard()
 
     def metadata(self, name: str, data: dict) -> None:
         """Write a metadata record (values become strings)."""
-        self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
-        self._f.flush()
+        with self._guard():
+            self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+            self._f.flush()
 
     def write(self, key: str, body: dict, log_time: int, publish_time: int, seq: int) -> None:
         """Append one message on channel ``key`` (``log_time``, ``publish_time``: ns since the epoch)."""
@@ -124,21 +178,47 @@ class LogWriter:
 
     def write_json(self, key: str, data: bytes, log_time: int, publish_time: int, seq: int) -> None:
         """Append one message whose body is already UTF-8 JSON."""
-        self._w.add_message(self._ids[key], log_time=log_time, data=data,
-                            publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
+        self._seq = seq
+        with self._guard():
+            self._w.add_message(self._ids[key], log_time=log_time, data=data,
+                                publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
         self.counts[key] += 1
+        self.frames += 1
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file."""
-        self._w.flush()
+        if self._delay > 0.0:
+            import time
+
+            time.sleep(self._delay)
+        with self._guard():
+            self._w.flush()
+            self._f.flush()
+        self._flushed_seq = self._seq
 
     def close(self) -> None:
         """Write the summary and footer (idempotent)."""
         if self._closed:
             return
         self._closed = True
-        self._w.finish()
-        self._f.close()
+        try:
+            with self._guard():
+                self._w.finish()
+                self._f.close()
+        except DiskError:
+            self._abandon_file()
+            raise
+
+    def abandon(self) -> None:
+        """After a :class:`DiskError`: close the file as it is (no summary, no footer)."""
+        self._closed = True
+        self._abandon_file()
+
+    def _abandon_file(self) -> None:
+        try:
+            self._f.close()
+        except OSError:
+            pass  # the buffered tail cannot be written either; the chunks before it are on disk
 
     def __enter__(self):
         return self

@@ -28,10 +28,11 @@ from pathlib import Path
 from bus.codec import Actuation, End, Measurement, Telemetry, decode, run_tag_for
 from bus.errors import CodecError
 from bus.transport import Channel, open_transport
-from recording.mcaplog import LogWriter, versions
+from recording.mcaplog import DiskError, LogWriter, versions
 from recording.results import load_result, save_result_dict
+from recording.seqranges import SeqRanges, count_in, missing_ranges
 
-__all__ = ["run_recorder", "frame_json"]
+__all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
@@ -73,11 +74,21 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         The same config as plain data, stored in the log's ``dstr.config`` record.
     settings : bus.settings.TransportSettings
         The recorder's transport endpoints.
+    out : str, optional
+        The result path the launcher reads; ``<out>.progress`` holds the number of
+        frames written so far (the launcher waits while it grows), and
+        ``<out>.outcome.json``, when the launcher writes it, the run's outcome and the
+        frames each loop process sent (``expected``).
     on_loop_end : callable, optional
         Called once the recording loop has ended, before the file is finalised
         (the process shell makes late stop signals harmless there).
+
+    Returns
+    -------
+    int
+        0 when the log was finalised (complete or not: the result says which), 1 when
+        the disk was full or failed (what was written before stays readable).
     """
-    _lower_priority()
     stop = {"flag": False}
 
     def handler(signum, frame):
@@ -92,6 +103,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last sample)
     max_seq = n_samples(cfg.simulation.duration, h) + 1 if cfg.run.mode == "lockstep" else None
     rejected: dict = {}
+    got = {k: SeqRanges() for k in ("meas", "act", "tele")}
 
     def reject(rx, reason: str) -> None:
         rejected[reason] = rejected.get(reason, 0) + 1
@@ -100,6 +112,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
 
     subscribe = frozenset({Channel.MEAS, Channel.ACT, Channel.TELE, Channel.END})
     idle_limit = max(3.0 * cfg.run.peer_timeout_s, 10.0)
+    progress = _Progress(out)
+    outcome_file = Path(str(out) + ".outcome.json") if out else None
+    expected = None
     w = LogWriter(log_path)
     try:
         w.metadata("dstr.config", {"config": json.dumps(cfg_dict)})
@@ -111,46 +126,62 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         w.metadata("dstr.versions", versions())
         with open_transport(settings, run_id, subscribe) as tr:
             _widen_receive_buffer(tr)
+            # Lower this thread only, after the transport's own threads have started: they
+            # stay at the loop's priority and keep taking frames off the bus into memory
+            # while this thread (formatting and writing, the costly part) waits for a CPU.
+            _lower_priority()
             if out:
                 Path(str(out) + ".ready").write_text("ready")
             t_start = time.monotonic()
-            outcome_file = Path(str(out) + ".outcome.json") if out else None
             outcome_until = 0.0
             seen_end = False
             last_rx = None
             last_flush = time.monotonic()
-            draining_until = None
+            draining = False
             drain_cap = 0.0
+            close_at = float("inf")
             stop_ns = 0
             while True:
                 now = time.monotonic()
-                if stop["flag"] and draining_until is None:
-                    # take every frame sent before the stop, in flight or queued (a recorder that
-                    # fell behind has a backlog): close at the first frame sent after it, once the
-                    # bus has been quiet for DRAIN_QUIET_S, or at the latest after DRAIN_MAX_S
-                    draining_until = now + DRAIN_QUIET_S
+                if stop["flag"] and not draining:
+                    # Take every frame sent before the stop, in flight or queued (a recorder that
+                    # fell behind has a backlog). Close once every frame the loop sent is in, or
+                    # when a poll finds the bus empty and it has been quiet for DRAIN_QUIET_S.
+                    draining = True
                     drain_cap = now + DRAIN_MAX_S
                     stop_ns = time.time_ns()  # the senders' clock: send_ns is time.time_ns() too
                     # should closing ever hang, say where (stderr goes into the launcher's report)
-                    faulthandler.dump_traceback_later(8.0, exit=False)
+                    faulthandler.dump_traceback_later(DRAIN_MAX_S + 8.0, exit=False)
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
                     # seen) give the launcher a moment to hand over the run's outcome (it writes it
                     # when the loop processes have exited)
                     outcome_until = now + 3.0
-                if draining_until is not None and now >= draining_until and (
-                        outcome_file is None or not seen_end or outcome_file.exists() or now >= outcome_until):
+                if draining and expected is None and outcome_file is not None and outcome_file.exists():
+                    expected = _expected(outcome_file)
+                if draining and expected is not None and _have_all(got, expected):
+                    break
+                if draining and now >= close_at:
+                    break
+                if draining and now >= drain_cap:
+                    print(f"dstr record: still draining after {DRAIN_MAX_S:g} s; closing the log", file=sys.stderr)
                     break
                 if last_rx is None and now - t_start > cfg.run.startup_timeout_s + idle_limit:
                     print("dstr record: no frame received; closing the log", file=sys.stderr)
                     break
-                if last_rx is not None and now - last_rx > idle_limit:
-                    print(f"dstr record: bus idle for {idle_limit:g} s; closing the log", file=sys.stderr)
-                    break
                 rx = tr.recv(0.02)
-                if rx is not None:
+                if rx is None:
+                    # an empty poll: nothing is queued. Only now may quiet time close the log, so a
+                    # recorder that was off the CPU for a while reads its backlog before it decides.
+                    now = time.monotonic()
+                    quiet = now - (last_rx if last_rx is not None else t_start)
+                    if draining and quiet >= DRAIN_QUIET_S and (
+                            outcome_file is None or not seen_end or expected is not None or now >= outcome_until):
+                        break
+                    if last_rx is not None and quiet > idle_limit:
+                        print(f"dstr record: bus idle for {idle_limit:g} s; closing the log", file=sys.stderr)
+                        break
+                else:
                     last_rx = time.monotonic()
-                    if draining_until is not None:
-                        draining_until = min(last_rx + DRAIN_QUIET_S, drain_cap)
                     try:
                         msg = decode(rx.data, tag)
                     except CodecError as exc:
@@ -160,39 +191,132 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                             reject(rx, "wrong_channel")
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
-                        elif draining_until is not None and msg.send_ns > stop_ns and not isinstance(msg, End):
+                        elif draining and msg.send_ns > stop_ns and not isinstance(msg, End):
                             # sent after the stop: the backlog is taken. Not recorded; close soon,
                             # but take the ENDs a Ctrl-C to the whole group makes the loop send
-                            drain_cap = min(drain_cap, now + DRAIN_QUIET_S)
-                            draining_until = min(draining_until, drain_cap)
+                            close_at = min(close_at, last_rx + DRAIN_QUIET_S)
                         else:
                             key, body = frame_json(msg, h)
                             w.write_json(key, body, rx.recv_ns, msg.send_ns, msg.seq)
-                            seen_end = seen_end or key == "end"
+                            if key == "end":
+                                seen_end = True
+                            else:
+                                got[key].add(msg.seq)
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
+                    progress.update(w.frames)
                     last_flush = time.monotonic()
             if on_loop_end is not None:
                 on_loop_end()  # the loop has ended; a late signal must not kill the finalising
+            if expected is None and outcome_file is not None and outcome_file.exists():
+                expected = _expected(outcome_file)
+            completeness = _completeness(got, expected)
             # Finalise the file (and hand back the result) before the bus is closed: a transport
             # that is slow to close must not cost the log its summary if the launcher loses
             # patience and kills us.
             _store_outcome(w, out)
             _store_realtime_timing(w, out)
+            w.metadata("dstr.log", {k: json.dumps(v) for k, v in completeness.items()})
             w.close()
+            progress.update(w.frames)
             if out:
                 save_result_dict(out, {"status": "complete", "counts": w.counts, "rejected": rejected,
-                                       "log": str(log_path)})
+                                       "log": str(log_path), **completeness})
+    except DiskError as exc:
+        # the disk is full or failing: stop writing, keep what is on disk readable, say so
+        if on_loop_end is not None:
+            on_loop_end()  # a stop signal must not turn this exit into a kill
+        print(f"dstr record: {exc}", file=sys.stderr)
+        w.abandon()
+        if out:
+            save_result_dict(out, {"status": "disk_error", "message": str(exc), "counts": w.counts,
+                                   "rejected": rejected, "log": str(log_path), "log_complete": False,
+                                   "disk_error_at": w.first_failed_sample,
+                                   **{k: v for k, v in _completeness(got, expected).items() if k != "log_complete"}})
+        faulthandler.cancel_dump_traceback_later()
+        return 1
     finally:
         w.close()
+        progress.close()
     faulthandler.cancel_dump_traceback_later()
     return 0
 
 
-#: On a stop request the recorder keeps reading until the bus has been quiet this long [s] ...
-DRAIN_QUIET_S = 0.2
-#: ... but no longer than this [s] (the launcher's patience is 30 s).
-DRAIN_MAX_S = 20.0
+class _Progress:
+    """``<out>.progress``: frames written so far, as 8 bytes rewritten in place (the launcher
+    waits for the recorder while this grows)."""
+
+    def __init__(self, out: str | None) -> None:
+        import os
+
+        self._fd = None
+        if out:
+            self._fd = os.open(str(out) + ".progress", os.O_RDWR | os.O_CREAT, 0o644)
+            self.update(0)
+
+    def update(self, frames: int) -> None:
+        import os
+
+        if self._fd is not None:
+            os.pwrite(self._fd, int(frames).to_bytes(8, "little"), 0)
+
+    def close(self) -> None:
+        import os
+
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def read_progress(out: str | Path) -> int | None:
+    """The frame count a recorder last wrote to ``<out>.progress`` (None: no such file yet)."""
+    try:
+        b = Path(str(out) + ".progress").read_bytes()
+    except OSError:
+        return None
+    return int.from_bytes(b[:8], "little") if len(b) >= 8 else None
+
+
+def _expected(outcome_file: Path) -> dict | None:
+    """The frames each loop process sent, from the launcher's outcome file ({key: ranges})."""
+    try:
+        data = json.loads(outcome_file.read_text())
+    except (OSError, ValueError):
+        return None
+    exp = data.get("expected")
+    return {k: exp[k] for k in ("meas", "act", "tele") if k in exp} if isinstance(exp, dict) else None
+
+
+def _have_all(got: dict, expected: dict) -> bool:
+    return all(got[k].count >= count_in(r) and not missing_ranges(r, got[k].ranges()) for k, r in expected.items())
+
+
+def _completeness(got: dict, expected: dict | None) -> dict:
+    """``log_complete``, the frames the log misses per channel (``log_missing``: ranges of seq)
+    and how many (``log_missing_count``); without the loop's counts, only the gaps inside
+    what was received can be told."""
+    out_missing, n_missing = {}, {}
+    for k, g in got.items():
+        have = g.ranges()
+        if expected is not None and k in expected:
+            miss = missing_ranges(expected[k], have)
+        else:
+            miss = [[a[1] + 1, b[0] - 1] for a, b in zip(have, have[1:])]
+        out_missing[k] = miss
+        n_missing[k] = count_in(miss)
+    return {"log_complete": expected is not None and not any(n_missing.values()),
+            "log_expected_known": expected is not None,
+            "log_missing": out_missing, "log_missing_count": n_missing,
+            "log_received": {k: g.count for k, g in got.items()}}
+
+
+#: On a stop request the recorder keeps reading until every frame the loop sent is in, or
+#: until a poll finds the bus empty after this long without a frame [s] ...
+DRAIN_QUIET_S = 0.5
+#: ... or, for a bus that never goes quiet (a peer still sending), this long [s]. A backlog the
+#: recorder has fallen behind on is already queued, so this does not bound catching up: the
+#: launcher waits as long as the recorder makes progress.
+DRAIN_MAX_S = 600.0
 
 #: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
 #: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
@@ -213,8 +337,9 @@ def _lower_priority() -> None:
 #: Receive buffer the recorder asks for on udp_multicast [bytes]. The loop's endpoints
 #: recover a lost frame by retransmission; the recorder cannot, and a 2 MiB buffer (the
 #: transport's 1 MiB, doubled by the kernel) rides out only ~0.2 s of a starved recorder
-#: at lockstep rates (each small datagram costs ~1.2 kB of buffer).
-RECORDER_RCVBUF_BYTES = 32 << 20
+#: at lockstep rates (each small datagram costs ~1.2 kB of buffer); 256 MiB hold ~200,000
+#: frames, a whole 40 s seed run at full lockstep speed, even if the recorder got no CPU.
+RECORDER_RCVBUF_BYTES = 256 << 20
 
 
 def _widen_receive_buffer(tr) -> int | None:

@@ -19,7 +19,7 @@ from study.system import build_system
 if TYPE_CHECKING:
     from dstr.config import Config
 
-__all__ = ["realtime_summary", "realtime_report", "pct"]
+__all__ = ["realtime_summary", "pct"]
 
 
 def pct(v, q) -> float | None:
@@ -90,56 +90,3 @@ def realtime_summary(cfg: "Config", plant: dict | None, ctrl: dict | None, compa
                 "diverged": rm.diverged,
             }
     return out
-
-
-def realtime_report(cfg: Config, o, out: dict):
-    """Add the real-time figures to a run's JSON summary ``out``; return its human text function.
-
-    A run whose tracking passed the divergence bounds is marked ``diverged``.
-    """
-    rt = realtime_summary(cfg, o.plant, o.controller)
-    out.update(rt)
-    if "theta_final" in rt:
-        o.status = "diverged" if rt.get("diverged") and o.status == "complete" else o.status
-    out["status"] = o.status
-
-    def us(v):
-        return "n/a" if v is None else f"{v * 1e6:.1f} us"
-
-    def human() -> str:
-        lines = [f"realtime run {o.run_id} over {o.transport}: {o.status}"]
-        for role, code in o.exits.items():
-            lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
-        for role, msg in o.messages.items():
-            for ln in msg.splitlines()[-3:]:
-                lines.append(f"  {role}: {ln}")
-        if "cycles" in rt:
-            lines += [
-                f"Cycles {rt['cycles']}, overruns {rt['overruns']} ({rt['overruns_waiting']} while waiting: "
-                f"the platform's), skipped {rt['skipped_cycles']}, GC collections in loop "
-                f"{rt['gc_collections_in_loop']}",
-                f"Deadline phase {us(rt['phase_s'])} after the plant's samples" + (
-                    "" if not rt["stall_probe"] else
-                    f" (stall probe: {rt['stall_probe']['stalls_per_s']:.0f} stalls/s, "
-                    f"{rt['stall_probe']['hits_per_s']:.1f}/s at this phase vs "
-                    f"{rt['stall_probe']['nominal_hits_per_s']:.1f}/s at the nominal one)"),
-                f"Wake-up lateness p50 {us(rt['wake_late_p50_s'])}, p99 {us(rt['wake_late_p99_s'])}, "
-                f"max {us(rt['wake_late_max_s'])}",
-                f"Sensor-to-actuator latency p50 {us(rt['latency_p50_s'])}, p99 {us(rt['latency_p99_s'])}",
-                f"Kernel step p50 {us(rt['step_time_p50_s'])}, p99 {us(rt['step_time_p99_s'])}; whole cycle (poll, "
-                f"step, sends) p50 {us(rt['cycle_time_p50_s'])}, p99 {us(rt['cycle_time_p99_s'])}, max "
-                f"{us(rt['cycle_time_max_s'])}; "
-                f"measurement age p50 {us(rt['meas_age_p50_s'])}",
-            ]
-        if "theta_final" in rt:
-            lines.append("Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in rt["theta_final"]))
-            lines.append("Tail RMS of e1: " + ("n/a" if rt["tail_rms_e1"] is None else f"{rt['tail_rms_e1']:.9f}"))
-            ref = rt.get("lockstep_at_measured_latency")
-            if ref:
-                lines.append(f"Exact sampled loop at tau = {ref['tau'] * 1e6:.1f} us: tail RMS "
-                             f"{ref['tail_rms_e1']:.9f}, gains " + ", ".join(f"{v:.8f}" for v in ref["theta_final"]))
-        if o.log:
-            lines.append(f"Log: {o.log}")
-        return "\n".join(lines)
-
-    return human

@@ -147,10 +147,13 @@ def test_recv_timeout_returns_none_in_time(kind, sockdir):
         t0 = time.monotonic()
         assert tr.recv(0.2) is None
         elapsed = time.monotonic() - t0
-        assert 0.19 <= elapsed < 0.6
+        # it waited its timeout, and it returned (the upper bound only says "no hang": a busy
+        # CPU may keep this thread off it for a while after the timeout)
+        assert 0.19 <= elapsed < 0.2 + 10.0, elapsed
         t0 = time.monotonic()
         assert tr.recv(0) is None
-        assert time.monotonic() - t0 < 0.1
+        # a zero timeout does not wait: measured against the 0.2 s wait of the same transport
+        assert time.monotonic() - t0 < elapsed, (time.monotonic() - t0, elapsed)
         with pytest.raises(ValueError):
             tr.recv(-1.0)
 

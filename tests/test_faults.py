@@ -45,7 +45,8 @@ from bus.ports import unixsock_endpoint
 from bus.settings import CanSettings, ZenohSettings
 from bus.transport import Channel, open_transport
 from dstr.config import with_overrides
-from dstr.launcher import run, summary_text
+from dstr.launcher import run
+from dstr.summary import summary_text
 from recording.mcaplog import read_log
 from study.sampled import run_single
 from study.system import build_system

@@ -254,3 +254,9 @@ def test_a_recorder_that_fell_behind_still_logs_every_sample(seed_cfg, tmp_path,
         assert seqs == list(range(len(seqs))), (key, "not a gap-free prefix")
         if transport == "can":
             assert len(seqs) >= o.steps, (key, len(seqs), o.steps)
+        # the run's summary names exactly what the log misses (nothing, over CAN)
+        want = [[len(seqs), o.steps - 1]] if len(seqs) < o.steps else []
+        assert o.log_missing.get(key, []) == want, (key, o.log_missing, len(seqs))
+    assert o.log_complete is (not o.log_missing), (o.log_complete, o.log_missing)
+    if transport == "can":
+        assert o.log_complete is True

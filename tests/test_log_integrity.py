@@ -1,0 +1,120 @@
+"""Nothing lost silently: the log is complete, or the run says exactly what it misses.
+
+Over every bus transport: a recorder that falls behind still logs every sample
+(the launcher waits while it makes progress); a full disk ends the recording
+with "log disk full at sample k", exit 3 and a readable prefix; a slow disk
+leaves the loop's results unchanged; a log path that cannot be written is bad
+input (exit 2) before anything starts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dstr.config import with_overrides
+from dstr.launcher import run
+from dstr.output import EXIT_LOG_INCOMPLETE, EXIT_USAGE
+from recording.mcaplog import FLUSH_DELAY_ENV, read_log
+from recording.seqranges import SeqRanges, missing_ranges, ranges_of
+from study.sampled import run_single
+from study.system import build_system
+from tests.conftest import ROOT
+
+BUS = ("zenoh", "can")
+
+
+def _dstr(*args, env=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "dstr", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def _seqs(L, key):
+    return ranges_of(sorted({m["seq"] for m in L.messages[key]}))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 512 KiB tmpfs mounted for the test (root only); the log fills it after ~700 samples."""
+    mnt = tmp_path / f"small-{uuid.uuid4().hex[:6]}"
+    mnt.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({p.stderr.strip() or p.returncode}): needs root")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.parametrize("transport", BUS)
+def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, transport):
+    log = small_disk / "run.mcap"
+    p = _dstr("run", "--transport", transport, "--duration", "4", "--log", str(log), "--json")
+    assert p.returncode == EXIT_LOG_INCOMPLETE, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    out = json.loads(p.stdout)
+    assert out["status"] == "complete" and out["steps"] == 4001, out  # the control run itself completed
+    assert out["log_complete"] is False
+    msg = out["messages"]["record"]
+    assert msg.startswith("log disk full at sample "), msg
+    k = int(msg.split("at sample ")[1].split(":")[0])
+    assert 0 < k < 4001, msg
+    # the summary names what is missing: every sample from k on, per channel
+    assert out["log_missing"]["meas"] == [[k, 4000]], out["log_missing"]
+    # what was written stays readable, up to the last complete chunk: samples 0..k-1 at least in part
+    L = read_log(log)
+    have = _seqs(L, "meas")
+    assert have and have[0][0] == 0 and have[-1][1] < k, (have, k)
+    r = _dstr("report", str(log), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("transport", BUS)
+def test_a_slow_disk_leaves_the_loop_unchanged_and_the_log_complete(seed_cfg, tmp_path, transport, monkeypatch):
+    """Every chunk flush sleeps 50 ms (each 50 ms of recording): the recorder falls far behind
+    while the loop runs, catches up after it, and the log holds every frame the loop sent."""
+    monkeypatch.setenv(FLUSH_DELAY_ENV, "0.05")
+    cfg = with_overrides(seed_cfg, transport=transport, duration=4.0)
+    o = run(cfg, record=True, log=str(tmp_path / "slow.mcap"))
+    assert o.status == "complete", (o.status, o.messages)
+    assert o.log_complete is True and o.log_missing == {}, (o.log_missing, o.messages)
+    ref = run_single(build_system(cfg))  # the loop is unaffected: bit-identical trajectories
+    assert np.array_equal(o.theta, ref.theta) and np.array_equal(o.u, ref.u)
+    L = read_log(tmp_path / "slow.mcap")
+    for key in ("meas", "act", "tele"):
+        assert _seqs(L, key) == [[0, 4000]], key
+
+
+@pytest.mark.parametrize("how", ["parent-is-a-file", "proc"])
+def test_an_unwritable_log_path_is_bad_input_before_anything_starts(tmp_path, how):
+    if how == "parent-is-a-file":
+        (tmp_path / "afile").write_text("x")
+        log = tmp_path / "afile" / "run.mcap"
+    else:
+        log = Path("/proc/dstr-no-such-dir/run.mcap")
+    p = _dstr("run", "--transport", "can", "--duration", "1", "--log", str(log), timeout=60)
+    assert p.returncode == EXIT_USAGE, (p.returncode, p.stderr)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("dstr run: lockstep")]
+    assert len(lines) == 1 and str(log) in lines[0] and "Traceback" not in p.stderr, p.stderr
+
+
+def test_seq_ranges_hold_any_arrival_order():
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        xs = rng.integers(0, 60, rng.integers(0, 80))
+        s, ref = SeqRanges(), set()
+        for x in xs:
+            assert s.add(int(x)) == (int(x) not in ref)
+            ref.add(int(x))
+        assert s.ranges() == ranges_of(sorted(ref)) and s.count == len(ref)
+        exp = ranges_of(rng.integers(0, 60, 30))
+        want = set().union(*[set(range(a, b + 1)) for a, b in exp]) - ref if exp else set()
+        assert missing_ranges(exp, s.ranges()) == ranges_of(sorted(want))
