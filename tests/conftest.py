@@ -50,7 +50,10 @@ def replace_sim(cfg, **kw):
 
 
 TRANSPORTS = ("inproc", "zenoh", "can")
-CASES = {"seed": dict(), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025)}
+# The seed config shortened to 10 s (10,001 samples; bit-identity holds at every sample, so the
+# length adds nothing but time: test_lockstep.py runs the whole 40 s once over Zenoh), and a
+# fractional latency.
+CASES = {"seed_10s": dict(duration=10.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=10.0)}
 
 
 @pytest.fixture(scope="session")
@@ -68,3 +71,16 @@ def lockstep_runs(seed_cfg, tmp_path_factory):
             o = run(cfg, record=rec, log=str(logs / f"{case}-{tr}.mcap") if rec else None)
             out[case, tr] = (cfg, o)
     return out
+
+
+# pytest-xdist (``-n 2 --dist loadgroup`` in pyproject.toml): each test file runs on one worker,
+# so that its module fixtures are built once; the two files that share the session's lockstep
+# runs (test_lockstep.py, test_mcap.py) run on the same worker.
+_SHARED_GROUPS = {"test_lockstep.py": "lockstep_runs", "test_mcap.py": "lockstep_runs"}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, name)))

@@ -29,7 +29,7 @@ def dstr(*args, timeout=180):
 
 @pytest.mark.parametrize("transport", BUS)
 def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transport):
-    cfg, o = lockstep_runs["seed", transport]
+    cfg, o = lockstep_runs["seed_10s", transport]
     n = o.steps
     seqs: dict = {t: set() for t in TOPICS.values()}
     with open(o.log, "rb") as f:
@@ -57,7 +57,7 @@ def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transpo
 
 @pytest.mark.parametrize("transport", BUS)
 def test_report_matches_the_run_summary(lockstep_runs, transport, tmp_path):
-    cfg, o = lockstep_runs["seed", transport]
+    cfg, o = lockstep_runs["seed_10s", transport]
     p = dstr("report", o.log, "--json", "--csv", str(tmp_path / "r.csv"), "--plots", str(tmp_path / "plots"))
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
@@ -77,7 +77,7 @@ def test_report_matches_the_run_summary(lockstep_runs, transport, tmp_path):
         assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 1000, name
 
 
-@pytest.mark.parametrize("case", ("seed", "h5ms_tau2.5ms"))
+@pytest.mark.parametrize("case", ("seed_10s", "h5ms_tau2.5ms"))
 @pytest.mark.parametrize("transport", BUS)
 def test_replay_is_bit_exact(lockstep_runs, transport, case):
     _, o = lockstep_runs[case, transport]
@@ -92,7 +92,10 @@ def test_replay_detects_one_altered_actuation_byte(lockstep_runs, tmp_path):
     data = bytearray(Path(o.log).read_bytes())
     # the 1000th actuation body: change the last digit of its "u" value
     needle = b'{"seq": 1000, "t": '
-    starts = [i for i in range(len(data)) if data.startswith(needle, i)]
+    starts, i = [], data.find(needle)
+    while i >= 0:
+        starts.append(i)
+        i = data.find(needle, i + 1)
     target = None
     for i in starts:
         j = data.find(b'"u": ', i, i + 200)
