@@ -50,9 +50,9 @@ def replace_sim(cfg, **kw):
 
 
 TRANSPORTS = ("inproc", "zenoh", "can")
-# The seed config shortened to 10 s (10,001 samples; bit-identity holds at every sample, so the
-# length adds nothing but time: test_lockstep.py runs the whole 40 s once over Zenoh), and a
-# fractional latency.
+# The seed config shortened to 10 s (10,001 samples: bit-identity is checked at every sample, so
+# the length adds nothing but time; test_sampled.py checks the whole 40 s in process against the
+# seed's printed figures), and a fractional latency.
 CASES = {"seed_10s": dict(duration=10.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=10.0)}
 
 

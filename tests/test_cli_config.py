@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from dstr.cli import main
 from dstr.config import ConfigError, load_config
 from tests.conftest import ROOT
 
@@ -41,7 +42,7 @@ def test_continuous_json():
         (lambda s: s + "\n[run]\nphase_fraction = 1.5\n", "run.phase_fraction must be in [0, 1)"),
     ],
 )
-def test_bad_config_exit_2_names_the_problem(tmp_path, edit, needle):
+def test_bad_config_exit_2_names_the_problem(tmp_path, capsys, edit, needle):
     bad = edit(DEFAULT)
     assert bad != DEFAULT, "edit did not apply"
     f = tmp_path / "bad.toml"
@@ -49,9 +50,11 @@ def test_bad_config_exit_2_names_the_problem(tmp_path, edit, needle):
     with pytest.raises(ConfigError) as ei:
         load_config(f)
     assert needle in str(ei.value), str(ei.value)
-    p = dstr("continuous", "--config", str(f))
-    assert p.returncode == 2, (p.returncode, p.stderr)
-    assert needle in p.stderr, p.stderr
+    # the console command's path, in process (tests/test_bad_input.py runs the real console script)
+    code = main(["continuous", "--config", str(f)])
+    err = capsys.readouterr().err
+    assert code == 2, (code, err)
+    assert needle in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_missing_config_file(tmp_path):

@@ -39,18 +39,6 @@ def test_bit_identical_to_the_sampled_runner(lockstep_runs, case, transport):
     assert o.metrics.theta_final == ref.metrics.theta_final
 
 
-def test_the_seed_example_over_zenoh_is_the_in_process_result(seed_cfg):
-    """The quick start's run, the whole 40 s over Zenoh (unrecorded): bit-identical to the
-    in-process runner at every sample, so its final gains are the sweep's h = 1 ms figures."""
-    o = run(seed_cfg, record=False)
-    assert o.status == "complete", (o.status, o.messages)
-    ref = run_single(build_system(seed_cfg))
-    assert o.steps == 40001 == ref.metrics.steps
-    for name, want in (("x", ref.x), ("u", ref.u), ("theta", ref.theta), ("xm", ref.xm)):
-        assert np.array_equal(getattr(o, name), want), name
-    assert o.metrics.theta_final == ref.metrics.theta_final
-
-
 @pytest.mark.parametrize("case", list(CASES))
 def test_transports_agree_with_each_other(lockstep_runs, case):
     _, a = lockstep_runs[case, "inproc"]

@@ -10,7 +10,6 @@ input (exit 2) before anything starts.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import uuid
