@@ -30,7 +30,7 @@ __all__ = [
     "ACT_W_T", "ACT_W_U", "ACT_W_RECV_NS", "ACT_W_STEP_NS",
     "TELE_W_R", "TELE_W_XM1", "TELE_W_XM2", "TELE_W_TH1", "TELE_W_TH2", "TELE_W_THR",
     "END_W_STATUS", "HDR_W_SEND_NS", "HDR_U16_TAG", "HDR_U32_SEQ",
-    "frame_format",
+    "frame_format", "SEQ_MAX",
 ]
 
 #: Wire format version carried in every header.
@@ -43,6 +43,8 @@ HEADER_SIZE = 16
 HDR_W_SEND_NS = 1
 HDR_U16_TAG = 1
 HDR_U32_SEQ = 1
+#: Largest sequence number a header carries (u32): bounds the samples of any one run.
+SEQ_MAX = 0xFFFFFFFF
 
 KIND_MEAS = 1
 KIND_ACT = 2

@@ -28,6 +28,7 @@ transport's (``bench/alloc.py`` measures both).
 
 from __future__ import annotations
 
+import array
 import gc
 import math
 import time
@@ -208,9 +209,10 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     m_len : int
         Length of the newest measurement frame (0: none yet).
     LOG : (n, 15) ndarray
-        Row k receives [meas seq, wake late (s), measurement age (s), u, r,
+        Row k % n receives [meas seq, wake late (s), measurement age (s), u, r,
         xm1, xm2, th1, th2, thr, x1, x2, -, wall time]; columns 12 and 14 of
-        the previous stepped cycle's row its step time and cycle time (s).
+        the previous stepped cycle's row its step time and cycle time (s). A log
+        of fewer rows than cycles is a ring of the last n.
     kf : float
         Cycle index k.
     wall_s, late_s : float
@@ -246,9 +248,12 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     t_i64 = t_u8.view(np.int64)
     t_f64 = t_u8.view(np.float64)
     k = int(kf)
+    rows = LOG.shape[0]
+    row = k % rows  # a ring of the last `rows` cycles (k itself when the log holds every cycle)
     if prev_row >= 0.0:
-        LOG[int(prev_row), 12] = prev_step_s
-        LOG[int(prev_row), 14] = prev_cycle_s
+        pr = int(prev_row) % rows
+        LOG[pr, 12] = prev_step_s
+        LOG[pr, 14] = prev_cycle_s
     if m_len != _MS or m_u8[0] != _KIND_MEAS or m_u8[1] != _VERSION or m_u16[L.HDR_U16_TAG] != tag:
         if m_len != 0:
             mem[4] += 1.0
@@ -266,25 +271,25 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     now_ns = wall_s * 1e9
     t = kf * h
     r = command_value(ck, cp, t)
-    LOG[k, 0] = seq
-    LOG[k, 1] = late_s
-    LOG[k, 2] = (now_ns - float(m_i64[L.HDR_W_SEND_NS])) * 1e-9
-    LOG[k, 4] = r
+    LOG[row, 0] = seq
+    LOG[row, 1] = late_s
+    LOG[row, 2] = (now_ns - float(m_i64[L.HDR_W_SEND_NS])) * 1e-9
+    LOG[row, 4] = r
     xm1 = st[0]
     xm2 = st[1]
     th1 = st[2]
     th2 = st[3]
     thr = st[4]
-    LOG[k, 5] = xm1
-    LOG[k, 6] = xm2
-    LOG[k, 7] = th1
-    LOG[k, 8] = th2
-    LOG[k, 9] = thr
-    LOG[k, 10] = x1
-    LOG[k, 11] = x2
-    LOG[k, 13] = wall_s
+    LOG[row, 5] = xm1
+    LOG[row, 6] = xm2
+    LOG[row, 7] = th1
+    LOG[row, 8] = th2
+    LOG[row, 9] = thr
+    LOG[row, 10] = x1
+    LOG[row, 11] = x2
+    LOG[row, 13] = wall_s
     u = kernel_step(c, st, x1, x2, r)
-    LOG[k, 3] = u
+    LOG[row, 3] = u
     mem[3] += 1.0
     bad = not (abs(st[2]) <= thb and abs(st[3]) <= thb and abs(st[4]) <= thb and math.isfinite(u))
     if bad:
@@ -315,13 +320,20 @@ assert len(LOG_COLUMNS) == _LOG_N
 
 
 class RealtimeResult:
-    """Per-cycle record of a real-time run (rows of cycles that ran; NaN rows were skipped)."""
+    """Per-cycle record of a real-time run (rows of cycles that ran; NaN rows were skipped).
+
+    Row i of ``log`` is cycle ``log_first + i`` (0 unless a run until stopped wrapped its
+    window); ``ran`` lists the cycles that stepped and sent their actuation and telemetry
+    (seq = cycle), as inclusive ranges ``[[lo, hi], ...]`` over the whole run.
+    """
 
     __slots__ = ("status", "message", "log", "cycles", "overruns", "skipped", "bad_frames", "reused",
-                 "gc_collections", "wall_s", "overruns_waiting", "phase_s", "probe")
+                 "gc_collections", "wall_s", "overruns_waiting", "phase_s", "probe", "log_first", "ran")
 
     def __init__(self, status, message, log, mem, gc_collections, wall_s, overruns_waiting=0.0, phase_s=None,
-                 probe: PhaseChoice | None = None):
+                 probe: PhaseChoice | None = None, log_first: int = 0, ran: list | None = None):
+        self.log_first = int(log_first)
+        self.ran = [] if ran is None else ran
         self.status = status
         self.message = message
         self.log = log
@@ -374,12 +386,18 @@ class RealtimeController:
         Probe the CPU's periodic stalls at start-up and put the deadlines at the quietest
         phase in [phase, max(phase, controller.clock.PHASE_HI)] h (:func:`controller.clock.choose_phase`),
         probed once the first measurement is in.
+    window : int, optional
+        Rows of the cycle log, a ring of the last ``window`` cycles; default
+        ``n_cycles``, every cycle.
+    until_stopped : bool
+        A service run: a stop request (or the plant's END status 2) ends it as
+        ``stopped``, its normal end.
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport, run_tag: int, n_cycles: int,
                  late_fraction: float = 0.1, timeout_periods: int = 3, startup_timeout_s: float = 30.0,
                  spin_s: float = 2e-4, theta_bound: float = 1e6, phase: float = 0.5,
-                 align_phase: bool = True) -> None:
+                 align_phase: bool = True, window: int | None = None, until_stopped: bool = False) -> None:
         from bus.transport import Channel
 
         self.kernel = kernel
@@ -413,11 +431,16 @@ class RealtimeController:
         self.ws[_WS_CP:] = self.params
         self.mem = self.ws[_WS_MEM:_WS_MEM + 6]
         self.mem[0] = -1.0
-        self.log = np.full((self.n, len(LOG_COLUMNS)), np.nan)
+        self.until_stopped = bool(until_stopped)
+        self.W = self.n if window is None else min(int(window), self.n)
+        self.log = np.full((self.W, len(LOG_COLUMNS)), np.nan)
+        #: cycles that did not step, as flat (first, last) pairs of doubles (16 B a gap): appended
+        #: only when a gap shows (a skip, a bad frame), never on the per-step path
+        self.gaps = array.array("d")
         self.end_buf = bytearray(L.END_SIZE)
         # addresses for rt_cycle_at (the buffers above live as long as this object)
         self._addr = (address_of(self.ws), self.ws.size, address_of(self.kernel.state), address_of(self.meas_buf),
-                      address_of(self.act_buf), address_of(self.tele_buf), address_of(self.log), self.n)
+                      address_of(self.act_buf), address_of(self.tele_buf), address_of(self.log), self.W)
         self._ch_meas = Channel.MEAS
         self._ch_act = Channel.ACT
         self._ch_tele = Channel.TELE
@@ -436,8 +459,12 @@ class RealtimeController:
             time.sleep(0.0005)
         return False
 
-    def _warm_up(self) -> None:
-        # compile / load every numba function the loop calls, on copies, before the clock starts
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) every numba function the loop and its start-up
+        probe call, on copies, before the service is announced ready and the clock starts."""
+        from controller.clock import PROBE_THRESHOLD_S, probe_buffer, stall_probe
+
+        stall_probe(1e-4, PROBE_THRESHOLD_S, probe_buffer(1e-4))
         ws, st, log = self.ws.copy(), self.kernel.state.copy(), np.zeros((1, len(LOG_COLUMNS)))
         m, a, t = bytearray(_MS), bytearray(_AS), bytearray(_TS)
         mu = np.frombuffer(m, dtype=np.uint8)
@@ -467,8 +494,12 @@ class RealtimeController:
 
     def run(self) -> RealtimeResult:
         """Run the loop; returns when all cycles ran, the plant is lost, or a stop was requested."""
-        self._warm_up()
+        self.warm_up()
         if not self._wait_first():
+            if self._stop:  # stopped before the first measurement came in: nothing was lost
+                return RealtimeResult("stopped" if self.until_stopped else "interrupted",
+                                      "controller stopped by signal before the first measurement", self.log,
+                                      self.mem, 0, 0.0)
             return RealtimeResult("peer_lost", "controller: no measurement from the plant simulator within "
                                   f"{self.startup_timeout_s:g} s", self.log, self.mem, 0, 0.0)
         # probe once every process of the run is up (and off this CPU with run.isolate_cpu)
@@ -482,6 +513,7 @@ class RealtimeController:
     def _loop(self, phase_s: float, probe: PhaseChoice | None) -> RealtimeResult:
         # loop-safe references: no attribute lookups that allocate inside the loop
         LOG, mem, h = self.log, self.mem, self.h
+        gaps = self.gaps
         ws_a, ws_n, st_a, m_a, a_a, t_a, log_a, log_n = self._addr
         m_buf, a_buf, t_buf, end_buf = self.meas_buf, self.act_buf, self.tele_buf, self.end_buf
         poll, send = self.tr.poll_latest_into, self.tr.send
@@ -510,7 +542,8 @@ class RealtimeController:
             try:
                 while kf < n_f:
                     if self._stop:
-                        status, message = "interrupted", "controller stopped by signal"
+                        status = "stopped" if self.until_stopped else "interrupted"
+                        message = "controller stopped by signal"
                         break
                     deadline = t0 + kf * h
                     now = mono()  # the loop is done with the previous cycle and starts to wait
@@ -539,7 +572,9 @@ class RealtimeController:
                         silent += 1.0
                         if poll(ch_e, end_buf) == 24:
                             # the plant finished (or aborted) before our last cycle
-                            if end_buf[16] != 0:
+                            if end_buf[16] == 2 and self.until_stopped:
+                                status, message = "stopped", "controller: the plant simulator was stopped"
+                            elif end_buf[16] != 0:
                                 status, message = "plant_aborted", "controller: the plant simulator aborted the run"
                             break
                         if silent > lost_after:
@@ -556,6 +591,11 @@ class RealtimeController:
                     if code == CYCLE_OK or code == CYCLE_DIVERGED:
                         send(ch_a, a_buf)
                         send(ch_t, t_buf)
+                        if kf != prev_row + 1.0:
+                            # cycles since the last that stepped did not (skipped, bad frame):
+                            # kept for the log's completeness check; allocates only here
+                            gaps.append(prev_row + 1.0)
+                            gaps.append(kf - 1.0)
                         prev_row = kf
                         prev_step = step
                         prev_cycle = mono() - woke  # wake-up to the last send: poll, step, sends
@@ -568,8 +608,32 @@ class RealtimeController:
             finally:
                 mem[1] = overruns
                 mem[2] = skipped
+        wall_s = wall() - start_wall
         if prev_row >= 0.0:
-            LOG[int(prev_row), 12] = prev_step
-            LOG[int(prev_row), 14] = prev_cycle
-        return RealtimeResult(status, message, LOG, mem, frozen.collections, wall() - start_wall, waiting, phase_s,
-                              probe)
+            LOG[int(prev_row) % self.W, 12] = prev_step
+            LOG[int(prev_row) % self.W, 14] = prev_cycle
+        log, first, ran = self._window(int(prev_row) + 1)
+        return RealtimeResult(status, message, log, mem, frozen.collections, wall_s, waiting, phase_s, probe,
+                              first, ran)
+
+    def _window(self, end: int) -> tuple[np.ndarray, int, list]:
+        """After the loop: the cycle log in cycle order, its first cycle, and the ranges of the
+        cycles that stepped, 0..end - 1 less the gaps. A ring row of a cycle that did not step
+        still holds the cycle one window before it: cleared here, so every consumer reads
+        NaN rows as cycles that did not run, as in a log that holds every cycle."""
+        W, LOG = self.W, self.log
+        ran, lo = [], 0
+        g = self.gaps
+        for j in range(0, len(g), 2):
+            a, b = int(g[j]), int(g[j + 1])
+            if a > lo:
+                ran.append([lo, a - 1])
+            lo = b + 1
+            if end > W and b >= end - W:  # the gap reaches into the window: stale rows
+                for c in range(max(a, end - W), b + 1):
+                    LOG[c % W, :] = np.nan
+        if end > lo:
+            ran.append([lo, end - 1])
+        if end <= W:
+            return LOG, 0, ran
+        return np.roll(LOG, -(end % W), axis=0), end - W, ran

@@ -29,6 +29,11 @@ returns ``peer_lost``. If the gains pass ``theta_bound`` (or a step would
 make any value non-finite) the state is left at its last finite value, END
 status 3 is published and the status is ``diverged``: no overflow ever
 reaches the wire or the gains.
+
+A run until stopped (``until_stopped``) keeps a ring of the last ``window``
+samples (row k % window) and ends ``stopped`` on a stop request or on the
+plant's END status 2, its normal end. The result's arrays are in sample order
+(row 0 is sample ``first``); actuation and telemetry 0..``steps`` - 1 were sent.
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ from bus.errors import CodecError
 from bus.transport import Channel, Received, Transport
 from controller.command import Command, command_value
 from controller.kernel import NSTATE, DirectSTR, kernel_step
+from controller.ring import unroll
 
 __all__ = ["ControllerResult", "ControllerService", "FrameCounters", "END_COMPLETE", "END_PEER_LOST",
            "END_INTERRUPTED", "END_DIVERGED", "END_STATUS_NAMES"]
@@ -78,10 +84,12 @@ class FrameCounters(dict):
 
 @dataclass
 class ControllerResult:
-    """What the controller saw and did, per sample (arrays of length N + 1).
+    """What the controller saw and did, per sample (arrays of length N + 1, or the window
+    of a run until stopped: row i is sample ``first + i``).
 
     ``status`` is ``"complete"``, ``"peer_lost"``, ``"plant_aborted"``,
-    ``"diverged"`` or ``"interrupted"``; ``steps`` counts kernel steps taken.
+    ``"diverged"``, ``"interrupted"`` or (a run until stopped) ``"stopped"``; ``steps``
+    counts kernel steps taken, and actuations and telemetry 0..steps - 1 were sent.
     """
 
     status: str
@@ -99,6 +107,7 @@ class ControllerResult:
     message: str = ""
     answered_duplicates: int = 0
     detect_ns: int = 0
+    first: int = 0
 
 
 class ControllerService:
@@ -124,12 +133,18 @@ class ControllerService:
     x_bound, theta_bound : float
         ``limits.x_bound`` (plausibility of a measurement) and
         ``limits.theta_bound`` (divergence of the gains).
+    window : int, optional
+        Rows kept per per-sample array (a ring of the last ``window`` samples);
+        default N + 1, every sample.
+    until_stopped : bool
+        A service run: a stop request (or the plant's END status 2) ends it as
+        ``stopped``, its normal end.
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport: Transport, run_tag: int,
                  n_samples: int, peer_timeout_s: float = 2.0, startup_timeout_s: float = 60.0,
                  linger_s: float | None = None, x_bound: float = math.inf,
-                 theta_bound: float = math.inf) -> None:
+                 theta_bound: float = math.inf, window: int | None = None, until_stopped: bool = False) -> None:
         self.kernel = kernel
         self.kind, self.params = command.compile()
         self.transport = transport
@@ -141,17 +156,21 @@ class ControllerService:
         self.linger_s = self.peer_timeout_s if linger_s is None else float(linger_s)
         self.x_bound = float(x_bound)
         self.theta_bound = float(theta_bound)
-        n = self.N + 1
+        self.until_stopped = bool(until_stopped)
+        n = self.N + 1 if window is None else min(int(window), self.N + 1)
+        self.W = n
         # Preallocated: the loop writes into these and allocates no containers.
         self.r = np.full(n, np.nan)
         self.xm = np.full((n, 2), np.nan)
         self.theta = np.full((n, 3), np.nan)
         self.u = np.full(n, np.nan)
         self.x = np.full((n, 2), np.nan)
-        self.meas_send_ns = np.zeros(n, dtype=np.int64)
-        self.meas_recv_ns = np.zeros(n, dtype=np.int64)
-        self.act_send_ns = np.zeros(n, dtype=np.int64)
-        self.step_ns = np.zeros(n, dtype=np.int64)
+        # np.full, not np.zeros: every page is touched here, none in the loop, so a run until
+        # stopped has its whole resident size from the start
+        self.meas_send_ns = np.full(n, 0, dtype=np.int64)
+        self.meas_recv_ns = np.full(n, 0, dtype=np.int64)
+        self.act_send_ns = np.full(n, 0, dtype=np.int64)
+        self.step_ns = np.full(n, 0, dtype=np.int64)
         self._act = bytearray(ACTUATION_STRUCT.size)
         self._tele = bytearray(TELEMETRY_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
@@ -171,6 +190,7 @@ class ControllerService:
         self.counters = FrameCounters()
         self._answered = False  # an actuation is cached in self._act
         self._overflow_at = -1  # sample at which an overflowed gain update shows
+        self._rows_end = 0  # one past the newest sample written to the arrays
 
     def request_stop(self) -> None:
         """Ask the loop to stop at its next wake-up (signal handlers call this)."""
@@ -221,13 +241,18 @@ class ControllerService:
             if msg.status != END_COMPLETE:
                 name = END_STATUS_NAMES.get(msg.status)
                 if msg.status == END_INTERRUPTED:
-                    self.status = "interrupted"
+                    # the plant was stopped: for a service that is the normal end
+                    self.status = "stopped" if self.until_stopped else "interrupted"
                 elif msg.status == END_DIVERGED:
                     self.status = "diverged"
                 else:
                     self.status = "plant_aborted"
-                self.message = (f"controller: the plant simulator ended the run at sample {msg.seq} with END "
-                                f"status {msg.status} ({name or 'abort'}); output set to u = 0")
+                if self.status == "stopped":
+                    self.message = (f"controller: the plant simulator was stopped at sample {msg.seq}; output set "
+                                    "to u = 0")
+                else:
+                    self.message = (f"controller: the plant simulator ended the run at sample {msg.seq} with END "
+                                    f"status {msg.status} ({name or 'abort'}); output set to u = 0")
                 self.detect_ns = time.time_ns()
                 self._safe_state(self.k_next)
             return True
@@ -249,21 +274,23 @@ class ControllerService:
                 return False
             st = self.kernel.state
             r = command_value(self.kind, self.params, t)
-            self.r[k] = r
-            self.x[k, 0] = x1
-            self.x[k, 1] = x2
+            i = k % self.W  # the ring's row (k itself for a finite run: W = N + 1)
+            self._rows_end = k + 1
+            self.r[i] = r
+            self.x[i, 0] = x1
+            self.x[i, 1] = x2
             if self._overflow_at == k:
                 # the previous step's update overflowed: these are the gains of sample k (logged,
                 # never installed in the kernel, never sent)
                 bad = self._st_bad
-                self.xm[k, 0], self.xm[k, 1] = bad[0], bad[1]
-                self.theta[k, 0], self.theta[k, 1], self.theta[k, 2] = bad[2], bad[3], bad[4]
+                self.xm[i, 0], self.xm[i, 1] = bad[0], bad[1]
+                self.theta[i, 0], self.theta[i, 1], self.theta[i, 2] = bad[2], bad[3], bad[4]
                 return self._diverged(k, "the adaptive gains overflowed to a non-finite value")
-            self.xm[k, 0] = st[0]
-            self.xm[k, 1] = st[1]
-            self.theta[k, 0] = st[2]
-            self.theta[k, 1] = st[3]
-            self.theta[k, 2] = st[4]
+            self.xm[i, 0] = st[0]
+            self.xm[i, 1] = st[1]
+            self.theta[i, 0] = st[2]
+            self.theta[i, 1] = st[3]
+            self.theta[i, 2] = st[4]
             thb = self.theta_bound
             if not (abs(st[2]) <= thb and abs(st[3]) <= thb and abs(st[4]) <= thb):
                 return self._diverged(k, f"|theta| = {float(np.max(np.abs(st[2:5]))):.6g} passed "
@@ -283,17 +310,17 @@ class ControllerService:
                 st[:] = self._st_prev
                 self._overflow_at = k + 1
             tr = self.transport
-            self.u[k] = u
-            self.step_ns[k] = dt_ns
-            self.meas_send_ns[k] = msg.send_ns
-            self.meas_recv_ns[k] = rx.recv_ns
+            self.u[i] = u
+            self.step_ns[i] = dt_ns
+            self.meas_send_ns[i] = msg.send_ns
+            self.meas_recv_ns[i] = rx.recv_ns
             send_ns = time.time_ns()
-            self.act_send_ns[k] = send_ns
+            self.act_send_ns[i] = send_ns
             pack_actuation_into(self._act, 0, self.run_tag, k, send_ns, t, u, rx.recv_ns, dt_ns)
             self._answered = True
             tr.send(Channel.ACT, self._act)
-            pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, self.xm[k, 0], self.xm[k, 1],
-                                self.theta[k, 0], self.theta[k, 1], self.theta[k, 2])
+            pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, self.xm[i, 0], self.xm[i, 1],
+                                self.theta[i, 0], self.theta[i, 1], self.theta[i, 2])
             tr.send(Channel.TELE, self._tele)
             self.k_next = k + 1
         elif k == k_next - 1:
@@ -308,13 +335,19 @@ class ControllerService:
             self.counters.add("out_of_order")
         return False
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel the loop calls, on copies, before
+        the service is announced ready: no lazily compiled code may run inside the loop."""
+        kernel_step(self.kernel.coef, self.kernel.state.copy(), 0.0, 0.0, command_value(self.kind, self.params, 0.0))
+
     def run(self) -> ControllerResult:
         """Serve measurements until the plant's END, a fault, or a stop request."""
         tr = self.transport
         last_rx = time.monotonic()
         while True:
             if self._stop:
-                self.status, self.message = "interrupted", "controller stopped by signal; output set to u = 0"
+                self.status = "stopped" if self.until_stopped else "interrupted"
+                self.message = "controller stopped by signal; output set to u = 0"
                 self._send_end(END_INTERRUPTED)  # END first: a live plant must not take the u = 0 as u_k
                 self._safe_state(self.k_next)
                 break
@@ -347,6 +380,9 @@ class ControllerService:
                 # only the plant's own traffic (a new sample, a retransmission) proves it is alive;
                 # a stream of bad or stale frames does not keep a dead plant "alive"
                 last_rx = time.monotonic()
-        return ControllerResult(self.status, self.k_next, self.r, self.xm, self.theta, self.u, self.x,
-                                self.meas_send_ns, self.meas_recv_ns, self.act_send_ns, self.step_ns,
-                                dict(self.counters), self.message, self.dup_answers, self.detect_ns)
+        # after the loop (off the per-sample path): the ring in sample order
+        end = self._rows_end
+        arrays = [unroll(a, end)[0] for a in (self.r, self.xm, self.theta, self.u, self.x, self.meas_send_ns,
+                                               self.meas_recv_ns, self.act_send_ns, self.step_ns)]
+        return ControllerResult(self.status, self.k_next, *arrays, dict(self.counters), self.message,
+                                self.dup_answers, self.detect_ns, unroll(self.r, end)[1])

@@ -13,12 +13,28 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import re
 import sys
 
 from dstr.config import ConfigError
-from dstr.output import EXIT_INTERRUPTED, EXIT_USAGE
+from dstr.output import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 __all__ = ["main", "build_parser"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with bad arguments reported in one line (exit 2), ``-1e-3``, ``-inf`` or
+    ``-0.5,0`` read as a (negative) value, so that the range check names the key (no option
+    of dstr starts with a digit), and no abbreviated options (``dstr continuous --h 1`` was
+    ``--help``)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\d|\.\d|inf|nan)", re.IGNORECASE)
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 def _seconds_list(text: str) -> tuple[float, ...]:
@@ -32,7 +48,7 @@ def _seconds_list(text: str) -> tuple[float, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dstr", description=__doc__.splitlines()[0])
+    p = _Parser(prog="dstr", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     c = sub.add_parser("continuous", help="integrate the seed's continuous 7-state closed loop")
@@ -139,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dstr: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `dstr configs | head`: the reader left; nothing to report
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     raise AssertionError(args.command)  # pragma: no cover
 
 

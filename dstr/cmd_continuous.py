@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from dstr.output import EXIT_FAIL, EXIT_OK, emit
-from dstr.config import load_config
+from dstr.config import load_config, require_finite_duration
 from study.continuous import simulate_continuous, write_seed_csv
 from study.system import build_system
 
@@ -14,6 +14,7 @@ __all__ = ["cmd_continuous"]
 
 def cmd_continuous(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
+    require_finite_duration(cfg, "dstr continuous")  # simulation.duration = inf is for `dstr run`
     sys_ = build_system(cfg)
     tr = simulate_continuous(sys_, args.method)
     m = tr.metrics

@@ -25,7 +25,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from dstr.output import EXIT_OK  # noqa: E402
-from dstr.config import ConfigError, load_config  # noqa: E402
+from dstr.config import ConfigError, load_config, with_sweep_overrides  # noqa: E402
 from study.sweep import GridError, SweepResult, check_grid, clean_json, run_sweep  # noqa: E402
 from study.system import build_system, n_samples  # noqa: E402
 
@@ -107,6 +107,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     cfg = load_config(args.config)
+    # the flags against the limits of [sweep] (samples, grid size) before anything runs
+    with_sweep_overrides(cfg, h=args.h, tau=args.tau, duration=args.duration, boundaries=not args.no_boundaries)
     sw = cfg.sweep
     duration = sw.duration if args.duration is None else args.duration
     hs, taus = check_grid(sw.h if args.h is None else args.h, sw.tau if args.tau is None else args.tau, duration)

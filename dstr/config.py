@@ -35,6 +35,7 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "with_overrides",
+    "with_sweep_overrides",
     "validate",
     "DEFAULT_CONFIG",
     "shipped_configs",
@@ -42,10 +43,56 @@ __all__ = [
     "resolve_config",
     "TRANSPORTS",
     "MODES",
+    "INF_ALLOWED",
+    "MAX_SAMPLES",
+    "MIN_WINDOW_SAMPLES",
+    "MAX_WAIT_S",
+    "require_finite_duration",
+    "MAX_SWEEP_RUNS",
 ]
 
 TRANSPORTS = ("zenoh", "can", "inproc")
 MODES = ("lockstep", "realtime")
+
+#: Float keys whose meaning needs +inf. Every other float must be finite (NaN and -inf never
+#: pass). ``simulation.duration = inf``: `dstr run` runs until it is stopped (SIGINT or
+#: SIGTERM), keeping a window of the last ``run.window_samples`` samples, so it is exempt from
+#: MAX_SAMPLES; `dstr continuous` refuses it (:func:`require_finite_duration`).
+INF_ALLOWED: frozenset[str] = frozenset({"simulation.duration"})
+
+#: Most samples N = round(duration / h) one finite run may have. A finite run keeps every
+#: sample in memory: about 100-150 B per sample in the controller (r, xm, theta, u, x and four
+#: timestamps; 120 B per row of the real-time log), 40 B in the plant, and the launcher loads
+#: both result files again, so ~300 B per sample across the processes: 10 million samples
+#: (2.8 h at h = 1 ms) keep a run near 3 GB. `dstr continuous` keeps ~100 B per RK4 step, the
+#: sweep 16 B per reference sample and 8 B per delay-line slot; the same limit bounds each.
+#: A run with ``simulation.duration = inf`` keeps ``run.window_samples`` samples instead.
+MAX_SAMPLES = 10_000_000
+
+#: Smallest ``run.window_samples``: the summary's tail RMS and max dV need a window of some
+#: length (1000 samples: 1 s at h = 1 ms).
+MIN_WINDOW_SAMPLES = 1000
+
+#: Longest wait (s) a timeout may name: every wait in this project has a timeout, and a
+#: longer one is, for a person watching a run, a hang.
+MAX_WAIT_S = 3600.0
+
+#: Most (h, tau) runs in one sweep grid (rows of the result, its CSV and its JSON).
+MAX_SWEEP_RUNS = 10_000
+
+#: Smallest sweep.boundary_tol (s): a bisection of a bracket of at most 2 s stops after ~31
+#: halvings at 1e-9 s; below ~1e-16 s the bracket's ends become adjacent floats and it never stops.
+MIN_BOUNDARY_TOL = 1.0e-9
+
+#: The boundary scans of study.sweep: lanes per batch and the smallest h they run, for the
+#: delay-line bound (N_SCAN, N_SCAN_DV and the h_min defaults there; a test checks they agree).
+_SCAN_LANES = 256
+_SCAN_LANES_DV = 64
+_SCAN_H_MIN = 1.0e-3
+_SCAN_H_MIN_DV = 1.0e-4
+
+#: Highest CPU number run.cpu_affinity may name (Linux's NR_CPUS is at most 8192).
+MAX_CPU = 8191
 
 #: The shipped config a run uses when none is given.
 DEFAULT_CONFIG = "default"
@@ -169,6 +216,10 @@ class RunConfig:
     phase_fraction: float = 0.5
     align_phase: bool = True
     isolate_cpu: bool = True
+    #: samples each process keeps of a run with ``simulation.duration = inf`` (a ring of the
+    #: last W; a finite run keeps all N + 1): 131072 is 131 s at h = 1 ms, ~17 MB in the
+    #: controller and ~5 MB in the plant
+    window_samples: int = 131072
 
 
 @dataclass(frozen=True)
@@ -203,6 +254,15 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+def _base_key(key: str) -> str:
+    """``sweep.h[2]`` -> ``sweep.h``: the key a list entry belongs to."""
+    return key.split("[", 1)[0]
+
+
+#: Why a key that reads like a horizon refuses inf (appended to the message).
+_INF_WHY = {"sweep.duration": " (a sweep needs a finite horizon; only `dstr run` takes simulation.duration = inf)"}
+
+
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Check ``value`` against the annotation ``tp``; return the typed value."""
     origin = typing.get_origin(tp)
@@ -223,8 +283,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} must be a number, got {type(value).__name__} {value!r}")
         v = float(value)
-        if not math.isfinite(v):
-            raise ConfigError(f"{key} must be finite, got {value!r}")
+        if math.isnan(v) or (math.isinf(v) and not (v > 0.0 and _base_key(key) in INF_ALLOWED)):
+            why = _INF_WHY.get(_base_key(key), "") if math.isinf(v) else ""
+            raise ConfigError(f"{key} must be a finite number, got {value!r}{why}")
         return v
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -341,30 +402,73 @@ def load_config(path: str | Path | None = None) -> Config:
     return cfg
 
 
+#: The flags of `dstr run` that override [simulation] keys: (flag, key).
+_RUN_FLAGS = {"h": ("--h", "simulation.h"), "tau": ("--tau", "simulation.tau"),
+              "duration": ("--duration", "simulation.duration")}
+
+#: The flags of `dstr sweep` that override [sweep] keys: (flag, key).
+_SWEEP_FLAGS = {"h": ("--h", "sweep.h"), "tau": ("--tau", "sweep.tau"), "duration": ("--duration", "sweep.duration")}
+
+
+def _naming_flags(exc: ConfigError, flags: dict, over: dict) -> ConfigError:
+    """``exc`` with the overriding flags its message names put in front (``--h: simulation.h ...``)."""
+    msg = str(exc)
+    named = sorted((msg.index(key), flag) for name, (flag, key) in flags.items()
+                   if over.get(name) is not None and key in msg)
+    named = [flag for _pos, flag in named]  # in the order the message names their keys
+    return ConfigError(f"{', '.join(named)}: {msg}") if named else exc
+
+
 def with_overrides(cfg: Config, **over: Any) -> Config:
     """Return a copy with explicit overrides applied and validated.
 
     Keys: ``h``, ``tau``, ``duration`` (simulation), ``transport`` (kind),
-    ``mode`` (run mode), ``log_dir``. ``None`` values are ignored.
+    ``mode`` (run mode), ``log_dir``. ``None`` values are ignored. An error that
+    an override caused names the flag and the key (``--tau: simulation.tau ...``).
     """
-    sim = cfg.simulation
-    if over.get("h") is not None:
-        sim = dataclasses.replace(sim, h=_coerce(over["h"], float, "--h"))
-    if over.get("tau") is not None:
-        sim = dataclasses.replace(sim, tau=_coerce(over["tau"], float, "--tau"))
-    if over.get("duration") is not None:
-        sim = dataclasses.replace(sim, duration=_coerce(over["duration"], float, "--duration"))
-    tr = cfg.transport
-    if over.get("transport") is not None:
-        tr = dataclasses.replace(tr, kind=over["transport"])
-    run = cfg.run
-    if over.get("mode") is not None:
-        run = dataclasses.replace(run, mode=over["mode"])
-    if over.get("log_dir") is not None:
-        run = dataclasses.replace(run, log_dir=str(over["log_dir"]))
-    out = dataclasses.replace(cfg, simulation=sim, transport=tr, run=run)
-    validate(out)
+    try:
+        sim = cfg.simulation
+        for name, (_flag, key) in _RUN_FLAGS.items():
+            if over.get(name) is not None:
+                sim = dataclasses.replace(sim, **{name: _coerce(over[name], float, key)})
+        tr = cfg.transport
+        if over.get("transport") is not None:
+            tr = dataclasses.replace(tr, kind=over["transport"])
+        run = cfg.run
+        if over.get("mode") is not None:
+            run = dataclasses.replace(run, mode=over["mode"])
+        if over.get("log_dir") is not None:
+            run = dataclasses.replace(run, log_dir=str(over["log_dir"]))
+        out = dataclasses.replace(cfg, simulation=sim, transport=tr, run=run)
+        validate(out)
+    except ConfigError as exc:
+        raise _naming_flags(exc, _RUN_FLAGS, over) from None
     return out
+
+
+def with_sweep_overrides(cfg: Config, h: Any = None, tau: Any = None, duration: Any = None,
+                         boundaries: bool = True) -> Config:
+    """Return a copy with the flags of `dstr sweep` applied to ``[sweep]`` and validated.
+
+    ``h``, ``tau``: sequences of seconds; ``duration``: seconds; ``None`` keeps the
+    config's value. ``boundaries=False`` (``--no-boundaries``) skips the checks of the
+    ``sweep.boundary_*`` keys, which such a sweep does not use. An error that a flag
+    caused names the flag and the key (``--h: sweep.h ...``).
+    """
+    over = {"h": h, "tau": tau, "duration": duration}
+    try:
+        sw = cfg.sweep
+        for name, (_flag, key) in _SWEEP_FLAGS.items():
+            if over[name] is not None:
+                tp = float if name == "duration" else tuple[float, ...]
+                sw = dataclasses.replace(sw, **{name: _coerce(over[name], tp, key)})
+        _validate_sweep(sw, boundaries)
+        from plant_sim.plant import Plant
+
+        _check_sampled_plant(Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b), [("sweep.h", v) for v in sw.h])
+    except ConfigError as exc:
+        raise _naming_flags(exc, _SWEEP_FLAGS, over) from None
+    return dataclasses.replace(cfg, sweep=sw)
 
 
 def _matrix(name: str, rows: tuple[tuple[float, ...], ...], n: int):
@@ -375,25 +479,68 @@ def _matrix(name: str, rows: tuple[tuple[float, ...], ...], n: int):
     return np.array(rows, dtype=float)
 
 
-def validate(cfg: Config) -> None:
-    """Check every value; raise :class:`ConfigError` naming the key.
+def _samples(num_key: str, duration: float, den_key: str, h: float, why: str) -> None:
+    """``duration / h`` (the samples of a run) must not exceed :data:`MAX_SAMPLES`."""
+    n = duration / h  # a float: 1e308 / 1e-308 is inf here, not an OverflowError in round()
+    if not n <= MAX_SAMPLES:
+        raise ConfigError(f"{num_key} / {den_key} = {duration:g} s / {h:g} s = {n:.3g} samples exceeds the limit of "
+                          f"{MAX_SAMPLES:,} ({why})")
 
-    Builds the regulator design and the plant, so a non-Hurwitz reference
-    model, ``b = 0``, or a Q or Gamma that is not symmetric positive definite
-    is rejected here, before any process starts.
+
+def _wait(key: str, v: float) -> None:
+    """A timeout or interval (s) in (0, MAX_WAIT_S]."""
+    if not v > 0.0:
+        raise ConfigError(f"{key} must be > 0 s, got {v!r}")
+    if not v <= MAX_WAIT_S:
+        raise ConfigError(f"{key} = {v:g} s exceeds the limit of {MAX_WAIT_S:g} s (every wait has a timeout; "
+                          "a longer one is a hang)")
+
+
+_RUN_SAMPLES = ("a finite run keeps every sample in memory, ~300 B per sample across its processes; "
+                "simulation.duration = inf runs until stopped and keeps the last run.window_samples")
+
+
+def validate(cfg: Config) -> None:
+    """Check every value; raise :class:`ConfigError` naming the key and the limit.
+
+    Types and finiteness of every value first (so a Config built in code, e.g. by
+    ``dataclasses.replace``, is held to what a TOML file is), then each key's range
+    and the limits that keep a run's memory and waits bounded (:data:`MAX_SAMPLES`,
+    :data:`MAX_WAIT_S`, :data:`MAX_SWEEP_RUNS`). Builds the regulator design and the
+    plant, so a non-Hurwitz reference model, ``b = 0``, or a Q or Gamma that is not
+    symmetric positive definite is rejected here, before any process starts.
     """
+    import warnings
+
+    import numpy as np
+
     from controller.design import DesignError, STRDesign
     from plant_sim.plant import Plant, PlantError
     from study.system import command_from_config
 
+    config_from_dict(config_to_dict(cfg))  # every type, every float finite, every key named
+
     s = cfg.simulation
     for key, v in (("simulation.h", s.h), ("simulation.dt", s.dt), ("simulation.duration", s.duration)):
         if not v > 0.0:
-            raise ConfigError(f"{key} must be > 0, got {v!r}")
-    if s.tau < 0.0:
-        raise ConfigError(f"simulation.tau must be >= 0, got {s.tau!r}")
+            raise ConfigError(f"{key} must be > 0 s, got {v!r}")
+    if not s.tau >= 0.0:
+        raise ConfigError(f"simulation.tau must be >= 0 s, got {s.tau!r}")
     if s.h > s.duration:
-        raise ConfigError(f"simulation.h ({s.h}) must not exceed simulation.duration ({s.duration})")
+        raise ConfigError(f"simulation.h ({s.h:g} s) must not exceed simulation.duration ({s.duration:g} s)")
+    if s.dt > s.duration:
+        raise ConfigError(f"simulation.dt ({s.dt:g} s) must not exceed simulation.duration ({s.duration:g} s)")
+    if not math.isinf(s.duration):
+        # inf: a run until stopped keeps run.window_samples samples (checked below), not N + 1
+        _samples("simulation.duration", s.duration, "simulation.h", s.h, _RUN_SAMPLES)
+        _samples("simulation.duration", s.duration, "simulation.dt", s.dt,
+                 "`dstr continuous` keeps every RK4 step in memory")
+    if s.tau > s.duration:
+        # also bounds the delay line (tau / h slots) by the run's samples
+        raise ConfigError(f"simulation.tau ({s.tau:g} s) must not exceed simulation.duration ({s.duration:g} s): "
+                          "no actuation would reach the plant before the run ends")
+    # the delay line's own bound (implied by the two above for a finite duration, not for inf)
+    _samples("simulation.tau", s.tau, "simulation.h", s.h, "the plant's delay line holds tau / h samples")
     if len(cfg.plant.x0) != 2:
         raise ConfigError(f"plant.x0 must have 2 entries, got {list(cfg.plant.x0)}")
     if len(cfg.adaptation.theta0) != 3:
@@ -404,13 +551,17 @@ def validate(cfg: Config) -> None:
         if not v > 0.0:
             raise ConfigError(f"{key} must be > 0, got {v!r}")
     try:
-        Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b)
+        plant = Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b)
     except PlantError as exc:
         raise ConfigError(str(exc)) from None
     Q = _matrix("adaptation.Q", cfg.adaptation.Q, 2)
     G = _matrix("adaptation.Gamma", cfg.adaptation.Gamma, 3)
+    rm = cfg.reference_model
     try:
-        STRDesign(cfg.reference_model.wn, cfg.reference_model.zeta, Q, G, 1, cfg.adaptation.normalise)
+        with warnings.catch_warnings():
+            # SciPy warns (on stderr) when the Lyapunov equation is near-singular; P is judged below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            design = STRDesign(rm.wn, rm.zeta, Q, G, 1, cfg.adaptation.normalise)
     except DesignError as exc:
         msg = str(exc)
         if msg.startswith("Q ") or msg.startswith("Gamma "):
@@ -418,6 +569,13 @@ def validate(cfg: Config) -> None:
         elif "reference model" in msg:
             msg = "reference_model: " + msg
         raise ConfigError(msg) from None
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:
+        raise ConfigError(f"reference_model: wn = {rm.wn:g}, zeta = {rm.zeta:g} with adaptation.Q: the Lyapunov "
+                          f"equation Am'P + P Am = -Q cannot be solved ({exc})") from None
+    P = design.P
+    if not (np.isfinite(P).all() and np.linalg.eigvalsh(P).min() > 0.0):
+        raise ConfigError(f"reference_model: wn = {rm.wn:g}, zeta = {rm.zeta:g} with adaptation.Q give a Lyapunov "
+                          "solution P that is not positive definite in floating point (wn or zeta too far from 1)")
     try:
         command_from_config(cfg.command)
     except ValueError as exc:
@@ -432,20 +590,28 @@ def validate(cfg: Config) -> None:
             "plant and controller threads share the interpreter lock, so the timing would be the interpreter's"
         )
     r = cfg.run
-    for key, v in (
-        ("run.peer_timeout_s", r.peer_timeout_s),
-        ("run.startup_timeout_s", r.startup_timeout_s),
-        ("run.retransmit_s", r.retransmit_s),
-        ("run.late_fraction", r.late_fraction),
-    ):
-        if not v > 0.0:
-            raise ConfigError(f"{key} must be > 0, got {v!r}")
-    if r.timeout_periods < 1:
-        raise ConfigError(f"run.timeout_periods must be >= 1, got {r.timeout_periods!r}")
-    if not (math.isfinite(r.spin_s) and r.spin_s >= 0.0):
-        raise ConfigError(f"run.spin_s must be a finite time >= 0 s (>= h: never sleep), got {r.spin_s!r}")
+    _wait("run.peer_timeout_s", r.peer_timeout_s)
+    _wait("run.startup_timeout_s", r.startup_timeout_s)
+    _wait("run.retransmit_s", r.retransmit_s)
+    if not r.late_fraction > 0.0:
+        raise ConfigError(f"run.late_fraction must be > 0, got {r.late_fraction!r}")
+    if not MIN_WINDOW_SAMPLES <= r.window_samples <= MAX_SAMPLES:
+        raise ConfigError(f"run.window_samples must be in {MIN_WINDOW_SAMPLES:,}..{MAX_SAMPLES:,} (samples a run "
+                          f"with simulation.duration = inf keeps), got {r.window_samples!r}")
+    if not 1 <= r.timeout_periods <= MAX_SAMPLES:
+        raise ConfigError(f"run.timeout_periods must be in 1..{MAX_SAMPLES:,} (periods), got {r.timeout_periods!r}")
+    if r.mode == "realtime" and not r.timeout_periods * s.h <= MAX_WAIT_S:
+        raise ConfigError(f"run.timeout_periods x simulation.h = {r.timeout_periods} x {s.h:g} s = "
+                          f"{r.timeout_periods * s.h:g} s exceeds the limit of {MAX_WAIT_S:g} s (every wait has a "
+                          "timeout; a longer one is a hang)")
+    if not (r.spin_s >= 0.0 and r.spin_s <= MAX_WAIT_S):
+        raise ConfigError(f"run.spin_s must be a finite time >= 0 s and <= {MAX_WAIT_S:g} s (>= h: never sleep), "
+                          f"got {r.spin_s!r}")
     if not 0.0 <= r.phase_fraction < 1.0:
         raise ConfigError(f"run.phase_fraction must be in [0, 1), got {r.phase_fraction!r}")
+    for i, cpu in enumerate(r.cpu_affinity):
+        if not 0 <= cpu <= MAX_CPU:
+            raise ConfigError(f"run.cpu_affinity[{i}] must be a CPU number in 0..{MAX_CPU}, got {cpu!r}")
     if r.loss_action not in ("hold", "zero"):
         raise ConfigError(f"run.loss_action must be 'hold' or 'zero', got {r.loss_action!r}")
     z = cfg.transport.zenoh
@@ -464,24 +630,95 @@ def validate(cfg: Config) -> None:
         can_settings(cfg.transport.can)
     except TransportConfigError as exc:
         raise ConfigError(f"transport.can.{exc}") from None
-    sw = cfg.sweep
+    _validate_sweep(cfg.sweep, boundaries=True)
+    _check_sampled_plant(plant, [("simulation.h", s.h)] + [("sweep.h", v) for v in cfg.sweep.h])
+
+
+def require_finite_duration(cfg: Config, command: str) -> None:
+    """Raise :class:`ConfigError` unless ``simulation.duration`` is finite.
+
+    ``command`` (``"dstr continuous"``, ...) names what needs a finite horizon in the
+    message; only `dstr run` runs until it is stopped.
+    """
+    if math.isinf(cfg.simulation.duration):
+        raise ConfigError(f"simulation.duration must be a finite number for `{command}`, got inf (it integrates a "
+                          "finite horizon; only `dstr run` runs until stopped)")
+
+
+def _check_sampled_plant(plant, hs: list[tuple[str, float]]) -> None:
+    """The sampled plant at every (key, h) must have finite coefficients: a0 = 1e308 gives NaN
+    ones, and every sample of the run would be NaN, silently."""
+    import numpy as np
+
+    from plant_sim.exact import build_plant_coefficients
+
+    for key, hv in hs:
+        with np.errstate(all="ignore"):
+            pc, _m = build_plant_coefficients(plant, hv, 0.0)
+        if not np.isfinite(pc).all():
+            raise ConfigError(f"plant: a0 = {plant.a0:g}, a1 = {plant.a1:g}, b = {plant.b:g} give non-finite sampled "
+                              f"coefficients at {key} = {hv:g} s (the plant's matrix exponential overflows)")
+
+
+def _validate_sweep(sw: SweepConfig, boundaries: bool) -> None:
+    """The ``[sweep]`` checks of :func:`validate` (``boundaries``: also the ``sweep.boundary_*`` keys)."""
     for key, vals in (("sweep.h", sw.h), ("sweep.tau", sw.tau)):
         if not vals:
             raise ConfigError(f"{key} must not be empty")
-    if any(v <= 0.0 for v in sw.h):
-        raise ConfigError(f"sweep.h values must be > 0, got {list(sw.h)}")
-    if any(v < 0.0 for v in sw.tau):
-        raise ConfigError(f"sweep.tau values must be >= 0, got {list(sw.tau)}")
-    if not sw.duration > 0.0:
-        raise ConfigError(f"sweep.duration must be > 0, got {sw.duration!r}")
-    if any(v > sw.duration for v in sw.h):
-        raise ConfigError(f"sweep.h values must not exceed sweep.duration ({sw.duration}), got {list(sw.h)}")
-    if not 0.0 < sw.boundary_tau_at_h <= sw.duration:
-        raise ConfigError(f"sweep.boundary_tau_at_h must be in (0, sweep.duration], got {sw.boundary_tau_at_h!r}")
-    if not sw.boundary_h_at_tau >= 0.0:
-        raise ConfigError(f"sweep.boundary_h_at_tau must be >= 0, got {sw.boundary_h_at_tau!r}")
-    if not sw.boundary_tol > 0.0:
-        raise ConfigError(f"sweep.boundary_tol must be > 0, got {sw.boundary_tol!r}")
+    T = sw.duration
+    if not T > 0.0:
+        raise ConfigError(f"sweep.duration must be > 0 s, got {T!r}")
+    if not all(math.isfinite(v) and v > 0.0 for v in sw.h):
+        raise ConfigError(f"sweep.h values must be finite and > 0 s, got {list(sw.h)}")
+    if not all(math.isfinite(v) and v >= 0.0 for v in sw.tau):
+        raise ConfigError(f"sweep.tau values must be finite and >= 0 s, got {list(sw.tau)}")
+    for v in sw.h:
+        if v > T:
+            raise ConfigError(f"sweep.h value {v:g} s exceeds the duration sweep.duration = {T:g} s")
+    for v in sw.tau:
+        if v > T:
+            raise ConfigError(f"sweep.tau value {v:g} s exceeds the duration sweep.duration = {T:g} s: no actuation "
+                              "would reach the plant before the run ends")
+    hs, taus = set(sw.h), set(sw.tau)
+    h_min = min(hs)
+    _samples("sweep.duration", T, "min(sweep.h)", h_min, "each run of the grid keeps its reference trajectory")
+    n_ref = len(hs) * (T / h_min)
+    if not n_ref <= MAX_SAMPLES:
+        raise ConfigError(f"len(sweep.h) x sweep.duration / min(sweep.h) = {len(hs)} x {T / h_min:.3g} = {n_ref:.3g} "
+                          f"reference samples exceeds the limit of {MAX_SAMPLES:,} (the sweep holds the continuous "
+                          "reference on every h's grid, padded to the finest)")
+    runs = len(hs) * len(taus)
+    if runs > MAX_SWEEP_RUNS:
+        raise ConfigError(f"the sweep grid len(sweep.h) x len(sweep.tau) = {len(hs)} x {len(taus)} = {runs:,} runs "
+                          f"exceeds the limit of {MAX_SWEEP_RUNS:,}")
+    line = runs * (max(taus) / h_min + 2.0)
+    if not line <= MAX_SAMPLES:
+        raise ConfigError(f"the sweep's delay lines, {runs} runs x (max(sweep.tau) / min(sweep.h) + 2) = {line:.3g} "
+                          f"samples, exceed the limit of {MAX_SAMPLES:,} (lower max(sweep.tau) or raise min(sweep.h))")
+    if not boundaries:
+        return
+    if not MIN_BOUNDARY_TOL <= sw.boundary_tol:
+        raise ConfigError(f"sweep.boundary_tol must be >= {MIN_BOUNDARY_TOL:g} s (a smaller bisection tolerance "
+                          f"never ends in floating point), got {sw.boundary_tol!r}")
+    hb = sw.boundary_tau_at_h
+    if not 0.0 < hb <= T:
+        raise ConfigError(f"sweep.boundary_tau_at_h must be in (0, sweep.duration], got {hb!r}")
+    _samples("sweep.duration", T, "sweep.boundary_tau_at_h", hb, "the tau-boundary scan runs at this h: a run's limit")
+    line = _SCAN_LANES * (min(2.0, T / 8.0) / hb + 2.0)
+    if not line <= MAX_SAMPLES:
+        raise ConfigError(f"sweep.boundary_tau_at_h = {hb:g} s: the tau-boundary scan's delay lines, {_SCAN_LANES} "
+                          f"runs x (min(2 s, sweep.duration / 8) / h + 2) = {line:.3g} samples, exceed the limit of "
+                          f"{MAX_SAMPLES:,}")
+    tb = sw.boundary_h_at_tau
+    if not tb >= 0.0:
+        raise ConfigError(f"sweep.boundary_h_at_tau must be >= 0 s, got {tb!r}")
+    if tb > T:
+        raise ConfigError(f"sweep.boundary_h_at_tau ({tb:g} s) must not exceed sweep.duration ({T:g} s): no actuation "
+                          "would reach the plant before the run ends")
+    line = max(_SCAN_LANES * (tb / _SCAN_H_MIN + 2.0), _SCAN_LANES_DV * (tb / _SCAN_H_MIN_DV + 2.0))
+    if not line <= MAX_SAMPLES:
+        raise ConfigError(f"sweep.boundary_h_at_tau = {tb:g} s: the h-boundary scans' delay lines (down to h = "
+                          f"{_SCAN_H_MIN_DV:g} s) hold {line:.3g} samples, more than the limit of {MAX_SAMPLES:,}")
 
 
 def zenoh_settings(z: ZenohConfig, listen: tuple | None = None, connect: tuple | None = None):

@@ -15,6 +15,12 @@ then report ``interrupted`` (exit 130). Signals are held back while a child
 is being spawned, so no child is ever started without being tracked, and
 further signals during the shutdown do not cut it short. Children also get
 SIGTERM if the launcher itself dies (see :mod:`dstr.processes`).
+
+Runs until stopped. With ``simulation.duration = inf`` a signal is the normal
+end of the run: the same shutdown (the plant first, so that the controller
+hears its END), then the full summary with status ``stopped``, computed over
+the window of samples the processes kept (``metrics_window``), and exit 0, or
+3 when the log is incomplete.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from dstr.endpoints import dump_plan, plan_endpoints
 from dstr.processes import OffLoopCpu
 from dstr.summary import outcome_json, realtime_report, summary_text
 from recording.results import load_result
-from study.system import build_system
+from study.system import build_system, until_stopped, window_samples
 
 __all__ = ["RunOutcome", "RunInterrupted", "new_run_id", "run", "cmd_run", "summarise",
            "install_signal_handlers"]
@@ -60,12 +66,19 @@ class RunOutcome:
     Attributes
     ----------
     status : str
-        ``complete``, ``diverged``, ``peer_lost``, ``failed`` or ``interrupted``.
+        ``complete``, ``diverged``, ``peer_lost``, ``failed``, ``interrupted`` or (a run
+        until stopped, ended by a signal) ``stopped``.
     exits : dict
         Exit status per process role (``None`` for in-process threads).
     x, u, xm, theta, r : ndarray
         Per-sample trajectories (plant state, applied actuation, model state,
-        gains before the update, command), length N + 1.
+        gains before the update, command), length N + 1; for a run until stopped,
+        the samples of ``metrics_window`` only.
+    metrics_window : list of 2 ints or None
+        ``[k_first, k_last]``: the samples the metrics and the arrays cover (every
+        sample of a finite run; the retained window of a run until stopped).
+    stopped_by : str or None
+        The signal that stopped a run until stopped.
     """
 
     run_id: str
@@ -92,6 +105,8 @@ class RunOutcome:
     log_complete: bool | None = None
     #: frames the log misses, per channel: ranges [first, last] of sequence numbers
     log_missing: dict = field(default_factory=dict)
+    metrics_window: list | None = None
+    stopped_by: str | None = None
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -163,22 +178,30 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
 
     A run that a side stopped as ``diverged`` keeps the offending sample (its
     state or gains past the bound) as the last row, so the metrics say diverged.
+    The records of a run until stopped are windows (row i is sample ``first + i``):
+    the metrics are those of the samples both sides still hold, final gains at the
+    last, tail RMS over the window's final quarter, max dV over the window; the
+    returned arrays hold ``metrics_window`` = [k_first, k_last] too.
     """
     if plant is None or ctrl is None or "u" not in plant:
         return None, {}  # real-time runs are summarised by study.realtime_summary
-    n = int(min(plant["steps"], ctrl["steps"]))
+    n_done = int(min(plant["steps"], ctrl["steps"]))
+    p0, c0 = int(plant.get("first", 0)), int(ctrl.get("first", 0))
+    k0 = max(p0, c0)  # the first sample both windows hold (0 for a finite run)
+    rows_end = min(p0 + len(plant["x"]), c0 + len(ctrl["xm"]))
+    n = n_done
     diverged = "diverged" in (plant.get("status"), ctrl.get("status"))
-    if diverged and n < len(plant["x"]):
+    if diverged and n < rows_end:
         n += 1
-    if n == 0:
+    if n <= k0:
         return None, {}
-    x = plant["x"][:n]
-    xm = ctrl["xm"][:n]
-    th = ctrl["theta"][:n]
+    x = plant["x"][k0 - p0:n - p0]
+    xm = ctrl["xm"][k0 - c0:n - c0]
+    th = ctrl["theta"][k0 - c0:n - c0]
     lim = sys_.cfg.limits
     th_m = th
-    if diverged and n > int(min(plant["steps"], ctrl["steps"])):
-        row = n - 1
+    if diverged and n > n_done:
+        row = n - 1 - k0
         if np.isfinite(x[row]).all() and np.isfinite(th[row]).all() and np.all(np.abs(x[row]) <= lim.x_bound) \
                 and np.all(np.abs(th[row]) <= lim.theta_bound):
             # stopped for an overflow inside the step (u_k not finite), not a bound: the sample
@@ -187,7 +210,8 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
             th_m[row] = np.nan
     m, _ = closed_loop_metrics(x, xm, th_m, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
                                lim.x_bound, lim.theta_bound)
-    return m, {"x": x, "u": plant["u"][:n], "xm": xm, "theta": th, "r": ctrl["r"][:n]}
+    return m, {"x": x, "u": plant["u"][k0 - p0:n - p0], "xm": xm, "theta": th, "r": ctrl["r"][k0 - c0:n - c0],
+               "metrics_window": [k0, n - 1]}
 
 
 def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path, log: str | None) -> list[str]:
@@ -236,10 +260,24 @@ def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
 
     s = InprocSettings(hub_name="dstr-inproc")
     results: dict = {}
+    stopped: dict = {}
     with open_transport(s, run_id, subscriptions("controller", cfg.run.mode)) as tc, \
             open_transport(s, run_id, subscriptions("plant", cfg.run.mode)) as tp:
         ctrl = make_controller_service(cfg, tc, run_id)
         plant = make_plant_service(cfg, tp, run_id)
+        ctrl.warm_up()  # compiled before either thread starts its loop
+        plant.warm_up()
+        old = {}
+        if until_stopped(cfg) and threading.current_thread() is threading.main_thread():
+            # a run until stopped ends on a signal: both services stop and hand back their
+            # results (the window), instead of an interrupt cutting the plant's loop short
+            def on_stop(signum, frame):
+                stopped.setdefault("signal", signal.Signals(signum).name)
+                plant.request_stop()
+                ctrl.request_stop()
+
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                old[sig] = signal.signal(sig, on_stop)
         th = threading.Thread(target=lambda: results.__setitem__("controller", ctrl.run()), daemon=True)
         th.start()
         try:
@@ -250,12 +288,14 @@ def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
             raise
         finally:
             th.join(timeout=cfg.run.peer_timeout_s + 5.0)
+            for sig, hnd in old.items():
+                signal.signal(sig, hnd)
     import dataclasses
 
     def conv(r):
         names = [f.name for f in dataclasses.fields(r)] if dataclasses.is_dataclass(r) else r.__slots__
         return {n: getattr(r, n) for n in names}
-    return conv(results["plant"]), conv(results["controller"]), {}
+    return conv(results["plant"]), conv(results["controller"]), stopped
 
 
 def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool = True,
@@ -282,20 +322,24 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
     ------
     RunInterrupted
         On SIGINT (or SIGTERM/SIGHUP with :func:`install_signal_handlers`),
-        after the children were stopped and the log finalised.
+        after the children were stopped and the log finalised. A run until
+        stopped (``simulation.duration = inf``) is not interrupted by these: it
+        returns its outcome, status ``stopped`` (``stopped_by`` names the signal).
     """
     sys_ = build_system(cfg)
     run_id = new_run_id()
     kind = cfg.transport.kind
     t0 = time.perf_counter()
     if kind == "inproc":
-        plant, ctrl, _ = _run_inproc(cfg, run_id)
+        plant, ctrl, stopped = _run_inproc(cfg, run_id)
         exits = {"plant": None, "controller": None}
         msgs = {k: v["message"] for k, v in (("plant", plant), ("controller", ctrl)) if v.get("message")}
-        return _outcome(sys_, run_id, kind, plant, ctrl, None, exits, msgs, None, time.perf_counter() - t0)
+        return _outcome(sys_, run_id, kind, plant, ctrl, None, exits, msgs, None, time.perf_counter() - t0,
+                        stopped_by=stopped.get("signal"))
     run_dir = Path(tempfile.mkdtemp(prefix="dstr-", dir="/tmp"))
     procs: dict[str, subprocess.Popen] = {}
     files = {}
+    log_path = None
     try:
         cfg_path = run_dir / "config.json"
         cfg_path.write_text(json.dumps(config_to_dict(cfg)))
@@ -303,7 +347,6 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         plan_json = dump_plan(plan)
         if on_plan is not None:
             on_plan(run_id, plan)
-        log_path = None
         if record:
             log_path = check_log_path(log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap"))
         order = (["record"] if record else []) + ["controller", "plant"]
@@ -338,11 +381,17 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         return o
     except KeyboardInterrupt as exc:
         signame = str(exc) or "SIGINT"
+        service = until_stopped(cfg)  # a signal is how a run until stopped ends
         with _signals_deferred(raise_after=False):  # further signals must not cut the shutdown short
-            exits = _shutdown(procs, lambda ex: _write_outcome(run_dir, procs, ex, interrupted=signame))
+            exits = _shutdown(procs, lambda ex: _write_outcome(run_dir, procs, ex, interrupted=signame,
+                                                               stopped=service), plant_first=service)
             res = {r: (load_result(run_dir / f"{r}.npz") if (run_dir / f"{r}.npz").exists() else None)
                    for r in procs}
             msgs = _messages(run_dir, procs, files, exits, res)
+            if service:
+                o = _outcome(sys_, run_id, kind, res.get("plant"), res.get("controller"), res.get("record"), exits,
+                             msgs, log_path, time.perf_counter() - t0, stopped_by=signame)
+                return o
         finalised = exits.get("record") == 0 or (res.get("record") or {}).get("status") == "complete"
         raise RunInterrupted(signame, exits, msgs, log_path, finalised) from None
     finally:
@@ -391,16 +440,18 @@ def _messages(run_dir: Path, procs: dict, files: dict, exits: dict, res: dict) -
     return msgs
 
 
-def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | None = None) -> None:
+def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | None = None,
+                   stopped: bool = False) -> None:
     """Hand the loop's statuses and counters to the recorder, which stores them in the log
-    (metadata ``dstr.outcome``) when it finalises: the report then shows them."""
+    (metadata ``dstr.outcome``) when it finalises: the report then shows them.
+    ``interrupted`` names the signal; ``stopped``: it ended a run until stopped."""
     if "record" not in procs:
         return
     out: dict = {"exits": {r: exits.get(r) for r in ("plant", "controller") if r in exits},
                  "status": {}, "messages": {}, "counters": {}}
     sent: dict = {}
     if interrupted:
-        out["interrupted_by"] = interrupted
+        out["stopped_by" if stopped else "interrupted_by"] = interrupted
     for role in ("plant", "controller"):
         p = run_dir / f"{role}.npz"
         if not p.exists():
@@ -429,7 +480,7 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
 
 #: The launcher waits for the recorder while its progress file grows; a recorder that writes
 #: nothing new for this long is hung, not slow [s], and is killed (its log keeps what it flushed).
-RECORDER_STALL_S = 20.0
+RECORDER_STALL_S = 30.0
 #: Whatever the progress, a finalising recorder is killed after this long [s].
 RECORDER_MAX_S = 1800.0
 
@@ -486,32 +537,64 @@ def _log_completeness(plant: dict | None, ctrl: dict | None, rec: dict | None, m
         return False, {}
     if rec.get("status") == "disk_error":
         msgs["record"] = rec.get("message", "log write failed")
-        k = int(rec.get("disk_error_at") or 0)
-        have = [[0, k - 1]] if k > 0 else []
-        return False, {ch: m for ch, r in sent.items() if (m := missing_ranges(r, have))}
+        # per channel, everything after the newest frame a written chunk held
+        on_disk = rec.get("disk_on_disk") or {}
+        out = {}
+        for ch, r in sent.items():
+            last = int(on_disk.get(ch, -1))
+            if m := missing_ranges(r, [[0, last]] if last >= 0 else []):
+                out[ch] = m
+        return False, out
     missing = {k: v for k, v in (rec.get("log_missing") or {}).items() if v}
     return bool(rec.get("log_complete")), missing
 
 
 def sent_frames(role: str, res: dict) -> dict:
-    """The sequence numbers a loop process sent, per channel, as ranges (from its result)."""
+    """The sequence numbers a loop process sent, per channel, as ranges ``[[lo, hi], ...]``.
+
+    From the counters and ranges the services report (``meas_sent``; the lockstep
+    controller's ``steps``; the real-time controller's ``ran``), so they are exact
+    however long the run, when the per-sample arrays are only a window of it.
+    """
     from recording.seqranges import ranges_of
 
-    if role == "plant" and "meas_send_ns" in res:
-        return {"meas": ranges_of(np.flatnonzero(np.asarray(res["meas_send_ns"]) != 0))}
+    def upto(n: int) -> list:
+        return [[0, int(n) - 1]] if int(n) > 0 else []
+
+    if role == "plant":
+        if "meas_sent" in res:  # measurements 0..meas_sent - 1, in order
+            return {"meas": upto(res["meas_sent"])}
+        if "meas_send_ns" in res:
+            return {"meas": ranges_of(np.flatnonzero(np.asarray(res["meas_send_ns"]) != 0))}
     if role == "controller":
-        if "act_send_ns" in res:  # lockstep: one actuation and one telemetry per measurement answered
-            r = ranges_of(np.flatnonzero(np.asarray(res["act_send_ns"]) != 0))
+        if "act_send_ns" in res:  # lockstep: actuation and telemetry k for k = 0..steps - 1
+            r = upto(res["steps"]) if "first" in res else ranges_of(np.flatnonzero(np.asarray(res["act_send_ns"]) != 0))
             return {"act": r, "tele": r}
-        if "log" in res:  # real time: one of each per cycle that ran
+        if "ran" in res:  # real time: one of each per cycle that ran (seq = cycle)
+            r = [[int(a), int(b)] for a, b in res["ran"]]
+            return {"act": r, "tele": r}
+        if "log" in res:
             r = ranges_of(np.flatnonzero(np.isfinite(np.asarray(res["log"])[:, 0])))
             return {"act": r, "tele": r}
     return {}
 
 
-def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0) -> dict:
-    """Interrupt path: stop plant and controller together, then finalise the recorder."""
+#: A run until stopped stops its plant first and gives it this long [s] before the controller
+#: gets its SIGTERM: the controller then hears the plant's END (status 2) and ends ``stopped``,
+#: instead of the plant timing the stopped controller out as lost.
+PLANT_FIRST_S = 1.0
+
+
+def _shutdown(procs: dict, on_loop_done=None, grace: float = 5.0, plant_first: bool = False) -> dict:
+    """Interrupt path: stop plant and controller (together, or the plant first), then finalise
+    the recorder."""
     loop_roles = [r for r in ("plant", "controller") if r in procs]
+    if plant_first and "plant" in procs and procs["plant"].poll() is None:
+        try:
+            procs["plant"].send_signal(signal.SIGTERM)
+            procs["plant"].wait(timeout=PLANT_FIRST_S)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
     for r in loop_roles:
         if procs[r].poll() is None:
             try:
@@ -577,10 +660,16 @@ def _supervise(procs: dict, cfg: Config, on_loop_done=None, info: dict | None = 
     return _end_of_loop(procs, exits, on_loop_done)
 
 
-def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) -> RunOutcome:
+def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall,
+             stopped_by: str | None = None) -> RunOutcome:
+    """The run's :class:`RunOutcome` from the processes' results. ``stopped_by``: the signal
+    that ended a run until stopped (its normal end: status ``stopped``)."""
     metrics, arrays = summarise(sys_, plant, ctrl)
     statuses = [d.get("status") for d in (plant, ctrl) if d]
     loop_exits = [exits.get(r) for r in ("plant", "controller")]
+    service = until_stopped(sys_.cfg)
+    # a run until stopped ends "stopped" (or, at the wire's last seq, "complete")
+    ok = ("complete", "stopped") if service else ("complete",)
     if "interrupted" in statuses:
         status = "interrupted"
     elif "diverged" in statuses:
@@ -588,14 +677,20 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
     elif "peer_lost" in statuses:
         status = "peer_lost"  # the survivor's verdict (the lost side may have left no result)
     elif plant is None or ctrl is None:
-        status = "failed"
-    elif any(s != "complete" for s in statuses) or any(c not in (0, None) for c in loop_exits):
+        # stopped before a side was up (a side the stop signal itself ended before it had its
+        # handler counts): nothing failed; a side killed after its grace did
+        early = (0, None, EXIT_INTERRUPTED, -signal.SIGTERM, -signal.SIGINT, -signal.SIGHUP)
+        status = ("stopped" if service and stopped_by and all(s in ok for s in statuses)
+                  and all(c in early for c in loop_exits) else "failed")
+    elif any(s not in ok for s in statuses) or any(c not in (0, None) for c in loop_exits):
         status = "failed"
     elif metrics is not None and metrics.diverged:
         status = "diverged"
+    elif service and (stopped_by or "stopped" in statuses):
+        status = "stopped"
     else:
         status = "complete"
-    if "record" in exits and exits["record"] not in (0, None) and status == "complete":
+    if "record" in exits and exits["record"] not in (0, None) and status in ("complete", "stopped"):
         if rec and rec.get("status") == "disk_error":
             pass  # reported as an incomplete log (below), with the sample where the disk failed
         elif rec and rec.get("status") == "complete":
@@ -618,7 +713,8 @@ def _outcome(sys_, run_id, kind, plant, ctrl, rec, exits, msgs, log_path, wall) 
         log_complete, log_missing = _log_completeness(plant, ctrl, rec, msgs)
     return RunOutcome(run_id, kind, status, exits, msgs, metrics, steps, steps / pw if pw > 0 else 0.0, wall,
                       counters=counters, log=log_path, plant=plant, controller=ctrl, recorder=rec, **arrays,
-                      log_complete=log_complete, log_missing=log_missing)
+                      log_complete=log_complete, log_missing=log_missing,
+                      stopped_by=stopped_by if service else None)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -637,8 +733,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sys_ = build_system(cfg)
     record = cfg.run.record and not args.no_log and cfg.transport.kind != "inproc"
     if not args.json:
+        horizon = (f"until stopped (SIGINT or SIGTERM; keeping the last {window_samples(cfg):,} samples)"
+                   if until_stopped(cfg) else f"T={cfg.simulation.duration:g} s")
         print(f"dstr run: {cfg.run.mode} over {cfg.transport.kind}, h={cfg.simulation.h:g} s, "
-              f"tau={cfg.simulation.tau:g} s, T={cfg.simulation.duration:g} s ...", file=sys.stderr)
+              f"tau={cfg.simulation.tau:g} s, {horizon} ...", file=sys.stderr)
     try:
         o = run(cfg, log=args.log, record=record)
     except RunInterrupted as exc:
@@ -664,7 +762,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     else:
         human = lambda: summary_text(o, sys_)  # noqa: E731
     emit(out, args.json, human)
-    if o.status == "complete":
+    if o.status in ("complete", "stopped"):  # stopped: the normal end of a run until stopped
         return EXIT_OK if o.log_complete in (True, None) else EXIT_LOG_INCOMPLETE
     if o.status == "interrupted":
         return EXIT_INTERRUPTED

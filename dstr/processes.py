@@ -1,8 +1,9 @@
 """Process entry points started by `dstr run`: `dstr plant`, `dstr controller`, `dstr record`.
 
 Each is a thin shell: configure (config, transport, service) -> run -> close,
-then it writes its result (``--out``, an ``.npz``) and exits 0 (complete),
-1 (peer lost, diverged, aborted) or 130 (interrupted by SIGINT/SIGTERM).
+then it writes its result (``--out``, an ``.npz``) and exits 0 (complete, or
+stopped: the normal end of a run until stopped), 1 (peer lost, diverged,
+aborted) or 130 (interrupted by SIGINT/SIGTERM).
 A child started by the launcher gets SIGTERM if the launcher dies, so no
 child outlives it.
 """
@@ -27,8 +28,9 @@ __all__ = ["cmd_process", "exit_code_for", "subscriptions",
 
 
 def exit_code_for(status: str) -> int:
-    """Process exit status for a service status."""
-    if status == "complete":
+    """Process exit status for a service status (``stopped``: the normal end of a run until
+    stopped, so 0)."""
+    if status in ("complete", "stopped"):
         return EXIT_OK
     if status == "interrupted":
         return EXIT_INTERRUPTED
@@ -205,28 +207,36 @@ def ignore_stop_signals() -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def _window(cfg) -> dict:
+    """The services' window arguments: every sample for a finite run (W = N + 1, as if there
+    were no window), a ring of ``run.window_samples`` for a run until stopped."""
+    from study.system import until_stopped, window_samples
+
+    return {"window": window_samples(cfg), "until_stopped": until_stopped(cfg)}
+
+
 def make_plant_service(cfg, transport, run_id):
     from plant_sim.service import PlantService
+    from study.system import run_samples
 
     sys_ = build_system(cfg)
     if cfg.run.mode == "realtime":
         from plant_sim.realtime import RealtimePlant
 
         return RealtimePlant(sys_.plant, cfg.simulation.h, cfg.simulation.tau, cfg.plant.x0, transport,
-                             run_tag_for(run_id), sys_.N, timeout_periods=cfg.run.timeout_periods,
+                             run_tag_for(run_id), run_samples(cfg), timeout_periods=cfg.run.timeout_periods,
                              startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action,
-                             x_bound=cfg.limits.x_bound)
-    return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), sys_.N,
+                             x_bound=cfg.limits.x_bound, **_window(cfg))
+    return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), run_samples(cfg),
                         peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
                         retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action,
-                        x_bound=cfg.limits.x_bound)
+                        x_bound=cfg.limits.x_bound, **_window(cfg))
 
 
 def make_controller_service(cfg, transport, run_id):
     from controller.kernel import DirectSTR
     from controller.service import ControllerService
-    from study.system import command_from_config
-    from study.system import n_samples
+    from study.system import command_from_config, run_samples
 
     # The controller is built from the design alone: reference model, Q, Gamma, sgn(b).
     a = cfg.adaptation
@@ -235,15 +245,15 @@ def make_controller_service(cfg, transport, run_id):
         from controller.realtime import RealtimeController
 
         return RealtimeController(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
-                                  n_samples(cfg.simulation.duration, cfg.simulation.h) + 1,
+                                  run_samples(cfg) + 1,
                                   late_fraction=cfg.run.late_fraction, timeout_periods=cfg.run.timeout_periods,
                                   startup_timeout_s=cfg.run.startup_timeout_s, theta_bound=cfg.limits.theta_bound,
                                   spin_s=cfg.run.spin_s, phase=cfg.run.phase_fraction,
-                                  align_phase=cfg.run.align_phase)
+                                  align_phase=cfg.run.align_phase, **_window(cfg))
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
-                             n_samples(cfg.simulation.duration, cfg.simulation.h),
+                             run_samples(cfg),
                              peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
-                             x_bound=cfg.limits.x_bound, theta_bound=cfg.limits.theta_bound)
+                             x_bound=cfg.limits.x_bound, theta_bound=cfg.limits.theta_bound, **_window(cfg))
 
 
 SUBSCRIPTIONS = {
@@ -293,6 +303,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         if cfg.run.mode == "realtime":
             _timer_slack()
             _realtime_hygiene(cfg, role, loop)
+        service.warm_up()  # every kernel compiled before the run is announced ready
         if args.out:
             Path(str(args.out) + ".ready").write_text("ready")
         result = service.run()

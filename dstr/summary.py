@@ -2,10 +2,13 @@
 
 Lockstep and real-time runs share the fields and the log's completeness lines;
 a real-time run adds its timing figures (:func:`study.realtime_summary.realtime_summary`).
+A run until stopped (``simulation.duration = inf``, JSON ``"duration": null``) adds
+``metrics_window`` ([k_first, k_last], the samples its figures cover) and ``stopped_by``.
 """
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 from study.realtime_summary import realtime_summary
@@ -14,12 +17,25 @@ if TYPE_CHECKING:
     from dstr.config import Config
     from dstr.launcher import RunOutcome
 
-__all__ = ["outcome_json", "summary_text", "log_status_lines", "realtime_report"]
+__all__ = ["outcome_json", "summary_text", "log_status_lines", "realtime_report", "window_line"]
+
+
+def window_line(window: list | None, cfg, logged: bool = True) -> list[str]:
+    """The human line that says which samples a run until stopped's figures cover (none for a
+    finite run: they cover every sample); ``logged``: the run has a log, which holds them all."""
+    if window is None or not math.isinf(cfg.simulation.duration):
+        return []
+    return [f"Metrics over the retained window: samples {window[0]}..{window[1]} "
+            f"(the last run.window_samples = {cfg.run.window_samples:,}"
+            + ("; the log holds every sample)" if logged else ")")]
 
 
 def outcome_json(o: RunOutcome, sys_) -> dict:
-    """The DESIGN's summary fields for `dstr run --json`."""
+    """The DESIGN's summary fields for `dstr run --json` (``duration`` null: until stopped)."""
     m = o.metrics
+    service = math.isinf(sys_.cfg.simulation.duration)
+    extra = {"metrics_window": o.metrics_window, "stopped_by": o.stopped_by,
+             "window_samples": sys_.cfg.run.window_samples} if service else {}
     return {
         "run_id": o.run_id,
         "transport": o.transport,
@@ -42,14 +58,15 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
         "log_missing": o.log_missing,
         "h": sys_.cfg.simulation.h,
         "tau": sys_.cfg.simulation.tau,
-        "duration": sys_.cfg.simulation.duration,
+        "duration": None if service else sys_.cfg.simulation.duration,  # JSON has no inf
+        **extra,
     }
 
 
 def summary_text(o: RunOutcome, sys_) -> str:
     """The human summary of `dstr run` (lockstep)."""
     m = o.metrics
-    lines = [f"run {o.run_id} over {o.transport}: {o.status}"]
+    lines = [f"run {o.run_id} over {o.transport}: {o.status}" + (f" (by {o.stopped_by})" if o.stopped_by else "")]
     for role, code in o.exits.items():
         lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
     if o.first_failure:
@@ -58,6 +75,7 @@ def summary_text(o: RunOutcome, sys_) -> str:
         for ln in msg.splitlines()[-3:]:
             lines.append(f"  {role}: {ln}")
     if m:
+        lines += window_line(o.metrics_window, sys_.cfg, o.log is not None)
         lines += [
             "Ideal gains (validation only): " + ", ".join(f"{v:.8f}" for v in sys_.theta_star),
             "Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in m.theta_final),
@@ -103,14 +121,17 @@ def realtime_report(cfg: Config, o, out: dict):
     rt = realtime_summary(cfg, o.plant, o.controller)
     out.update(rt)
     if "theta_final" in rt:
-        o.status = "diverged" if rt.get("diverged") and o.status == "complete" else o.status
+        o.status = "diverged" if rt.get("diverged") and o.status in ("complete", "stopped") else o.status
     out["status"] = o.status
+    if "metrics_window" in rt:
+        o.metrics_window = rt["metrics_window"]
 
     def us(v):
         return "n/a" if v is None else f"{v * 1e6:.1f} us"
 
     def human() -> str:
-        lines = [f"realtime run {o.run_id} over {o.transport}: {o.status}"]
+        lines = [f"realtime run {o.run_id} over {o.transport}: {o.status}"
+                 + (f" (by {o.stopped_by})" if o.stopped_by else "")]
         for role, code in o.exits.items():
             lines.append(f"  {role:<10} exit {code if code is not None else '- (thread)'}")
         for role, msg in o.messages.items():
@@ -135,6 +156,7 @@ def realtime_report(cfg: Config, o, out: dict):
                 f"measurement age p50 {us(rt['meas_age_p50_s'])}",
             ]
         if "theta_final" in rt:
+            lines += window_line(rt.get("metrics_window"), cfg, o.log is not None)
             lines.append("Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in rt["theta_final"]))
             lines.append("Tail RMS of e1: " + ("n/a" if rt["tail_rms_e1"] is None else f"{rt['tail_rms_e1']:.9f}"))
             ref = rt.get("lockstep_at_measured_latency")

@@ -133,6 +133,12 @@ class ExactPlant:
         plant_step(self.pc, self.x, self.line, self.k, self.m, u_k)
         self.k += 1
 
+    def warm_up(self) -> None:
+        """Run :func:`plant_step` and :func:`applied_input` once on copies (compiles them)."""
+        x, line = self.x.copy(), self.line.copy()
+        plant_step(self.pc, x, line, 0, self.m, 0.0)
+        applied_input(line, 0, self.m)
+
     def applied(self) -> float:
         """Input acting just before the current sample."""
         return applied_input(self.line, self.k, self.m)

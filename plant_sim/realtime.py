@@ -12,6 +12,10 @@ Loss of the controller (no actuation for ``timeout_periods`` periods after
 the first one) puts the input in the safe state (hold or zero), publishes
 END with a nonzero status and returns ``peer_lost``. The garbage collector
 is frozen and disabled for the loop, as in the controller.
+
+A run until stopped (``until_stopped``) keeps a ring of the last ``window``
+samples (state, send times) and of the last ``window`` applied actuations, and
+ends ``stopped`` on a stop request; the result's arrays are in time order.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from controller.clock import grid_start
 from controller.realtime import FrozenGC
 from controller.zoh import zoh
 from plant_sim.plant import Plant
+from controller.ring import unroll
 
 __all__ = ["RealtimePlant", "RealtimePlantResult"]
 
@@ -44,12 +49,22 @@ class RealtimePlantResult:
     events : (M, 4) ndarray
         Applied actuations: [apply time (s, plant clock), u, measurement time it answers (s),
         sensor-to-actuator latency (s) = arrival - measurement time].
+    first : int
+        Sample of row 0 of ``x`` and ``meas_send_ns`` (0 unless a window wrapped).
+    events_first : int
+        Index (from 0, in the order applied) of the first row of ``events``.
+    meas_sent : int
+        Measurements 0..meas_sent - 1 were sent.
     """
 
     __slots__ = ("status", "message", "steps", "x", "meas_send_ns", "events", "counters", "wall_s", "safe_input",
-                 "t0_ns")
+                 "t0_ns", "first", "events_first", "meas_sent")
 
-    def __init__(self, status, message, steps, x, meas_send_ns, events, counters, wall_s, safe_input, t0_ns=0):
+    def __init__(self, status, message, steps, x, meas_send_ns, events, counters, wall_s, safe_input, t0_ns=0,
+                 first=0, events_first=0, meas_sent=0):
+        self.first = int(first)
+        self.events_first = int(events_first)
+        self.meas_sent = int(meas_sent)
         self.t0_ns = t0_ns
         self.status = status
         self.message = message
@@ -88,12 +103,18 @@ class RealtimePlant:
         Longest wait for the first actuation (s).
     loss_action : {"hold", "zero"}
         Safe input after a loss.
+    window : int, optional
+        Samples (and applied actuations) kept, a ring of the last ``window``; default
+        every one.
+    until_stopped : bool
+        A service run: a stop request ends it as ``stopped``, its normal end.
     """
 
     def __init__(self, plant: Plant, h: float, tau: float, x0, transport, run_tag: int, n_samples: int,
                  timeout_periods: int = 3, startup_timeout_s: float = 30.0, loss_action: str = "hold",
-                 x_bound: float = 1e6) -> None:
+                 x_bound: float = 1e6, window: int | None = None, until_stopped: bool = False) -> None:
         self.x_bound = float(x_bound)
+        self.until_stopped = bool(until_stopped)
         self.A = plant.A
         self.B = plant.B
         self.h = float(h)
@@ -105,8 +126,12 @@ class RealtimePlant:
         self.timeout_periods = int(timeout_periods)
         self.startup_timeout_s = float(startup_timeout_s)
         self.loss_action = loss_action
-        self.x = np.full((self.N + 1, 2), np.nan)
-        self.meas_send_ns = np.zeros(self.N + 1, dtype=np.int64)
+        self.W = self.N + 1 if window is None else min(int(window), self.N + 1)
+        self.x = np.full((self.W, 2), np.nan)
+        self.meas_send_ns = np.full(self.W, 0, dtype=np.int64)  # touched now, not in the loop
+        # applied actuations: a list for a finite run (as many as arrive), a ring of the last
+        # W rows for a run until stopped
+        self._ev_ring = np.full((self.W, 4), np.nan) if self.until_stopped else None
         self._buf = bytearray(MEASUREMENT_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
         self._stop = False
@@ -131,6 +156,10 @@ class RealtimePlant:
             except Exception:
                 return
 
+    def warm_up(self) -> None:
+        """Nothing to compile: the real-time plant integrates with SciPy's ``expm`` per event
+        (the same interface as the lockstep services, for the process shell)."""
+
     def run(self) -> RealtimePlantResult:
         # A collection of the interpreter's heap (numpy, scipy, zenoh) stops this process for
         # tens of ms: longer than the controller's loss window. The loop's garbage is acyclic
@@ -139,7 +168,9 @@ class RealtimePlant:
             return self._run()
 
     def _run(self) -> RealtimePlantResult:
-        h, N = self.h, self.N
+        h, N, W = self.h, self.N, self.W
+        ring = self._ev_ring
+        n_ev = 0
         x = self.x0.copy()
         u_cur = 0.0
         t_last = 0.0  # plant time of x
@@ -161,7 +192,8 @@ class RealtimePlant:
         last_seq = -1
         while True:
             if self._stop:
-                status, message = "interrupted", "plant stopped by signal"
+                status = "stopped" if self.until_stopped else "interrupted"
+                message = "plant stopped by signal"
                 break
             now = time.monotonic() - t0
             t_meas = k * h if k <= N else float("inf")
@@ -205,7 +237,12 @@ class RealtimePlant:
                 x = self._advance(x, ta - t_last, u_cur)
                 t_last = ta
                 u_cur = u
-                events.append((ta, u, tm, lat))
+                if ring is None:
+                    events.append((ta, u, tm, lat))
+                else:
+                    row = ring[n_ev % W]
+                    row[0], row[1], row[2], row[3] = ta, u, tm, lat
+                n_ev += 1
                 continue
             if end_at is not None and now >= end_at:
                 break
@@ -217,9 +254,9 @@ class RealtimePlant:
                     message = (f"plant: state diverged at t = {t_meas:.3f} s: |x| passed limits.x_bound = "
                                f"{self.x_bound:g} (or is not finite)")
                     break
-                self.x[k] = x
+                self.x[k % W] = x
                 send_ns = time.time_ns()
-                self.meas_send_ns[k] = send_ns
+                self.meas_send_ns[k % W] = send_ns
                 pack_measurement_into(self._buf, 0, self.tag, k, send_ns, t_meas, float(x[0]), float(x[1]), u_cur)
                 self.tr.send(Channel.MEAS, self._buf)
                 k += 1
@@ -229,6 +266,12 @@ class RealtimePlant:
         if status == "complete":
             self._send_end(N + 1, 0)
         else:
-            self._send_end(k, {"peer_lost": 1, "interrupted": 2, "diverged": 3}.get(status, 1))
-        ev = np.array(events, dtype=float).reshape(-1, 4)
-        return RealtimePlantResult(status, message, k, self.x, self.meas_send_ns, ev, counters, wall, safe, t0_ns)
+            self._send_end(k, {"peer_lost": 1, "interrupted": 2, "stopped": 2, "diverged": 3}.get(status, 1))
+        if ring is None:
+            ev, ev_first = np.array(events, dtype=float).reshape(-1, 4), 0
+        else:
+            ev, ev_first = unroll(ring, n_ev)
+            ev = ev[: min(n_ev, W)]
+        xs, first = unroll(self.x, k)
+        ms, _ = unroll(self.meas_send_ns, k)
+        return RealtimePlantResult(status, message, k, xs, ms, ev, counters, wall, safe, t0_ns, first, ev_first, k)

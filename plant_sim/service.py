@@ -16,6 +16,13 @@ non-finite) the run ends with END status 3 and ``diverged`` before any
 overflow reaches the wire. An END from the controller (it lost the plant,
 was interrupted, or its gains diverged) ends the run at once.
 
+A run until stopped (``until_stopped``) keeps a ring of the last ``window``
+samples in its arrays (row k % window) and ends ``stopped`` on a stop request
+or on the controller's END status 2: for a service that is the normal end.
+The result's arrays are unrolled to sample order, row 0 holding sample
+``first``; ``meas_sent`` says which measurements went out (0..meas_sent - 1)
+however long the run.
+
 Bad frames on the actuation channel never reach the plant input; they are
 counted by kind (codec errors, ``wrong_channel``, ``duplicate``, ``stale``,
 ``out_of_order``, ``inconsistent`` -- time field not seq * h).
@@ -32,6 +39,7 @@ import numpy as np
 from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, End, decode, pack_end_into, pack_measurement_into
 from bus.errors import CodecError
 from bus.transport import Channel, Transport
+from controller.ring import unroll
 from plant_sim.exact import ExactPlant
 
 __all__ = ["PlantResult", "PlantService", "END_COMPLETE", "END_PEER_LOST", "END_INTERRUPTED", "END_DIVERGED"]
@@ -48,11 +56,12 @@ _FROM_CONTROLLER = {END_PEER_LOST: ("peer_lost", "the controller lost the plant 
 
 @dataclass
 class PlantResult:
-    """The plant's side of a run (arrays of length N + 1).
+    """The plant's side of a run (arrays of length N + 1, or the window of a run until stopped).
 
-    ``status`` is ``"complete"``, ``"peer_lost"``, ``"diverged"`` or ``"interrupted"``;
-    ``steps`` counts actuations applied; ``wall_s`` is the lockstep loop's
-    wall time from the first measurement to the last actuation.
+    ``status`` is ``"complete"``, ``"peer_lost"``, ``"diverged"``, ``"interrupted"`` or
+    (a run until stopped) ``"stopped"``; ``steps`` counts actuations applied; ``wall_s``
+    is the lockstep loop's wall time from the first measurement to the last actuation.
+    Row i of the arrays is sample ``first + i``; measurements 0..``meas_sent`` - 1 were sent.
     """
 
     status: str
@@ -67,6 +76,8 @@ class PlantResult:
     message: str = ""
     safe_input: float = 0.0
     detect_ns: int = 0
+    meas_sent: int = 0
+    first: int = 0
 
 
 class PlantService:
@@ -90,11 +101,18 @@ class PlantService:
         Safe input when the controller is lost.
     x_bound : float
         ``limits.x_bound``: |x| past it ends the run as diverged.
+    window : int, optional
+        Rows kept per per-sample array (a ring of the last ``window`` samples);
+        default N + 1, every sample.
+    until_stopped : bool
+        A service run: a stop request (or the controller's END status 2) ends it
+        as ``stopped``, its normal end.
     """
 
     def __init__(self, plant: ExactPlant, transport: Transport, run_tag: int, n_samples: int,
                  peer_timeout_s: float = 2.0, startup_timeout_s: float = 60.0, retransmit_s: float = 0.05,
-                 loss_action: str = "hold", x_bound: float = math.inf) -> None:
+                 loss_action: str = "hold", x_bound: float = math.inf, window: int | None = None,
+                 until_stopped: bool = False) -> None:
         if loss_action not in ("hold", "zero"):
             raise ValueError(f"loss_action must be 'hold' or 'zero', got {loss_action!r}")
         self.plant = plant
@@ -108,11 +126,14 @@ class PlantService:
         self.retransmit_s = float(retransmit_s)
         self.loss_action = loss_action
         self.x_bound = float(x_bound)
-        n = self.N + 1
+        self.until_stopped = bool(until_stopped)
+        n = self.N + 1 if window is None else min(int(window), self.N + 1)
+        self.W = n
         self.x = np.full((n, 2), np.nan)
         self.u = np.full(n, np.nan)
-        self.meas_send_ns = np.zeros(n, dtype=np.int64)
-        self.act_recv_ns = np.zeros(n, dtype=np.int64)
+        # np.full, not np.zeros: every page is touched here, none in the loop
+        self.meas_send_ns = np.full(n, 0, dtype=np.int64)
+        self.act_recv_ns = np.full(n, 0, dtype=np.int64)
         self._meas = bytearray(MEASUREMENT_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
         self.counters: dict = {}
@@ -163,6 +184,11 @@ class PlantService:
             self._count("out_of_order")
         return None, None
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel the loop calls, before the run is
+        announced ready: a cold cache must not cost the first exchange a peer timeout."""
+        self.plant.warm_up()
+
     def run(self) -> PlantResult:
         """Run samples 0..N in lockstep with the controller."""
         tr = self.transport
@@ -174,11 +200,16 @@ class PlantService:
         safe = 0.0
         xb = self.x_bound
         end_code = END_COMPLETE
+        meas_sent = 0
+        W = self.W
+        rows_end = 0  # one past the newest sample written to the arrays
         for k in range(self.N + 1):
+            i = k % W  # the ring's row (k itself for a finite run: W = N + 1)
+            rows_end = k + 1
             x1 = float(p.x[0])
             x2 = float(p.x[1])
-            self.x[k, 0] = x1
-            self.x[k, 1] = x2
+            self.x[i, 0] = x1
+            self.x[i, 1] = x2
             if not (abs(x1) <= xb and abs(x2) <= xb):
                 # checked before packing: a NaN/inf state would not even encode
                 status = "diverged"
@@ -189,7 +220,8 @@ class PlantService:
                 break
             t = k * self.h
             send_ns = time.time_ns()
-            self.meas_send_ns[k] = send_ns
+            self.meas_send_ns[i] = send_ns
+            meas_sent = k + 1
             pack_measurement_into(self._meas, 0, self.run_tag, k, send_ns, t, x1, x2, p.applied())
             tr.send(Channel.MEAS, self._meas)
             if t_start is None:
@@ -201,7 +233,8 @@ class PlantService:
             u_k = None
             while u_k is None:
                 if self._stop:
-                    status, message = "interrupted", "plant stopped by signal"
+                    status = "stopped" if self.until_stopped else "interrupted"
+                    message = "plant stopped by signal"
                     end_code = END_INTERRUPTED
                     break
                 now = time.monotonic()
@@ -209,7 +242,7 @@ class PlantService:
                     status = "peer_lost"
                     self.detect_ns = time.time_ns()
                     end_code = END_PEER_LOST
-                    safe = (float(self.u[k - 1]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
+                    safe = (float(self.u[(k - 1) % W]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
                     what = "no actuation at all" if k == 0 else f"no actuation {k}"
                     message = (f"plant: lost the controller: {what} within {budget:g} s "
                                f"(run.{'startup' if k == 0 else 'peer'}_timeout_s); input "
@@ -227,17 +260,19 @@ class PlantService:
                 u, end = self._classify(rx, k)
                 if end is not None:
                     status, why = _FROM_CONTROLLER[end]
+                    if end == END_INTERRUPTED and self.until_stopped:
+                        status = "stopped"  # the controller was stopped: a service's normal end
                     self.detect_ns = time.time_ns()
                     end_code = end
-                    safe = (float(self.u[k - 1]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
+                    safe = (float(self.u[(k - 1) % W]) if k > 0 else 0.0) if self.loss_action == "hold" else 0.0
                     message = f"plant: {why} (END status {end} at sample {k}); run stopped"
                     break
                 if u is not None:
                     u_k = u
-                    self.act_recv_ns[k] = rx.recv_ns
+                    self.act_recv_ns[i] = rx.recv_ns
             if u_k is None:
                 break
-            self.u[k] = u_k
+            self.u[i] = u_k
             steps = k + 1
             if k < self.N:
                 p.step(u_k)
@@ -246,5 +281,10 @@ class PlantService:
             self._send_end(self.N + 1, END_COMPLETE)
         else:
             self._send_end(steps, end_code)
-        return PlantResult(status, steps, self.x, self.u, self.meas_send_ns, self.act_recv_ns, wall, retx,
-                           dict(self.counters), message, safe, self.detect_ns)
+        # after the loop (off the per-sample path): the ring in sample order
+        x, first = unroll(self.x, rows_end)
+        u, _ = unroll(self.u, rows_end)
+        ms, _ = unroll(self.meas_send_ns, rows_end)
+        ar, _ = unroll(self.act_recv_ns, rows_end)
+        return PlantResult(status, steps, x, u, ms, ar, wall, retx, dict(self.counters), message, safe,
+                           self.detect_ns, meas_sent, first)

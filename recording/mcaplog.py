@@ -113,6 +113,11 @@ class LogWriter:
         Output file (a ``.mcap``).
     chunk_size : int
         Chunk size target (bytes).
+    spool_index : bool
+        Keep the chunk index (one record per chunk, ~600 B in memory each: at 20
+        chunks/s some 40 MB an hour) in a temporary file until the summary is
+        written, so that a run until stopped records in bounded memory. The file
+        is byte for byte the same.
 
     Notes
     -----
@@ -123,22 +128,27 @@ class LogWriter:
     sleeps that long (a slow disk, for drills).
     """
 
-    def __init__(self, path, chunk_size: int = 32 * 1024) -> None:
+    def __init__(self, path, chunk_size: int = 32 * 1024, spool_index: bool = False) -> None:
         import os
 
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
+        # unbuffered, through a sink that counts what the OS accepted: after a failed write the
+        # log knows which samples are on disk
+        self._f = _Sink(open(self.path, "wb", buffering=0))
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.NONE)
+        #: True when the chunk index is spooled to disk (the mcap writer allowed it)
+        self.index_spooled = spool_index and _spool_chunk_index(self._w)
         self._closed = False
         #: messages handed to the writer
         self.frames = 0
         #: the first sample (seq) not on disk after a failed write
         self.first_failed_sample: int | None = None
-        self._seq = -1
-        self._flushed_seq = -1  # the newest seq in a chunk that reached the file
+        self._last: dict = {}  # the newest seq handed to the writer, per channel
+        #: the newest seq per channel that reached the file (a chunk holding it was written)
+        self.on_disk: dict = {}
         self._delay = float(os.environ.get(FLUSH_DELAY_ENV, "0") or 0.0)
         with self._guard():
             self._w.start(profile="", library="dstr")
@@ -159,7 +169,7 @@ class LogWriter:
             except OSError as exc:
                 if isinstance(exc, DiskError):
                     raise
-                self.first_failed_sample = self._flushed_seq + 1
+                self.first_failed_sample = min(self.on_disk.get(k, -1) for k in ("meas", "act", "tele")) + 1
                 what = "log disk full" if exc.errno == errno.ENOSPC else f"log write failed ({exc.strerror})"
                 raise DiskError(exc.errno, f"{what} at sample {self.first_failed_sample}: {self.path}",
                                 self.first_failed_sample) from None
@@ -178,10 +188,13 @@ class LogWriter:
 
     def write_json(self, key: str, data: bytes, log_time: int, publish_time: int, seq: int) -> None:
         """Append one message whose body is already UTF-8 JSON."""
-        self._seq = seq
+        before = self._f.written
         with self._guard():
             self._w.add_message(self._ids[key], log_time=log_time, data=data,
                                 publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
+        self._last[key] = seq
+        if self._f.written != before:  # a chunk, this message included, went to the file
+            self.on_disk = dict(self._last)
         self.counts[key] += 1
         self.frames += 1
 
@@ -194,7 +207,7 @@ class LogWriter:
         with self._guard():
             self._w.flush()
             self._f.flush()
-        self._flushed_seq = self._seq
+        self.on_disk = dict(self._last)
 
     def close(self) -> None:
         """Write the summary and footer (idempotent)."""
@@ -225,6 +238,82 @@ class LogWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class _Sink:
+    """The unbuffered file the MCAP writer writes to; ``written`` counts the bytes the OS took."""
+
+    def __init__(self, raw) -> None:
+        self._raw = raw
+        self.written = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view.nbytes:
+            n = self._raw.write(view)
+            if not n:
+                raise OSError("short write")
+            self.written += n
+            view = view[n:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self.written
+
+    def flush(self) -> None:
+        self._raw.flush()
+
+    def close(self) -> None:
+        self._raw.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._raw.closed
+
+
+class _SpooledChunkIndex:
+    """Stands in for the mcap writer's in-memory list of chunk index records: each record is
+    serialised to a temporary file as it is appended, and written back, in order and byte for
+    byte, when the writer builds the summary (which only appends to and iterates the list)."""
+
+    def __init__(self) -> None:
+        import tempfile
+
+        self._f = tempfile.TemporaryFile(prefix="dstr-chunk-index-")
+        self._n = 0
+
+    def append(self, index) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        index.write(b)
+        self._f.write(b.end())
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        # one pseudo-record that copies the spooled records into the summary
+        if self._n:
+            yield self
+
+    def write(self, builder) -> None:
+        self._f.flush()
+        self._f.seek(0)
+        while block := self._f.read(1 << 20):
+            builder.write(block)
+        self._f.seek(0, 2)
+
+
+def _spool_chunk_index(w) -> bool:
+    """Put a :class:`_SpooledChunkIndex` in place of mcap's ``Writer`` chunk index list (a
+    private attribute: an mcap that has none, or one with entries already, is left as it is)."""
+    name = "_Writer__chunk_indices"
+    if getattr(w, name, None) != []:
+        return False
+    setattr(w, name, _SpooledChunkIndex())
+    return True
 
 
 @dataclass

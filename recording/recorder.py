@@ -14,6 +14,17 @@ counts them by reason. When the launcher hands over the run's outcome
 (statuses, exits and the controller's and plant's frame counters, in
 ``<out>.outcome.json``) before stopping the recorder, it is stored as the
 metadata record ``dstr.outcome`` so that `dstr report` can show it.
+
+A run until stopped (``simulation.duration = inf``) has no N: no seq is out of
+the run. A stop signal that reaches the recorder with the loop (a signal to the
+process group) still records what the loop sends while it stops
+(:data:`STOP_GRACE_S`), and waits up to :data:`SERVICE_OUTCOME_WAIT_S` for the
+launcher's account of what was sent, so that such a stop leaves a complete log.
+Its real-time channels (``/dstr/timing``, ``/dstr/applied``) come from the
+processes' windows: the last ``run.window_samples`` cycles and actuations,
+which the ``dstr.log`` record states (``timing_cycles``, ``applied_events``).
+The MCAP writer's chunk index, which grows with the file, is kept on disk
+instead of in memory (:class:`recording.mcaplog.LogWriter` ``spool_index``).
 """
 
 from __future__ import annotations
@@ -32,7 +43,8 @@ from recording.mcaplog import DiskError, LogWriter, versions
 from recording.results import load_result, save_result_dict
 from recording.seqranges import SeqRanges, count_in, missing_ranges
 
-__all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE"]
+__all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE",
+           "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
@@ -98,10 +110,12 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     signal.signal(signal.SIGINT, handler)
     tag = run_tag_for(run_id)
     h = cfg.simulation.h
-    from study.system import n_samples
+    from study.system import n_samples, until_stopped
 
-    # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last sample)
-    max_seq = n_samples(cfg.simulation.duration, h) + 1 if cfg.run.mode == "lockstep" else None
+    service = until_stopped(cfg)
+    # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last
+    # sample); a run until stopped has no N
+    max_seq = n_samples(cfg.simulation.duration, h) + 1 if cfg.run.mode == "lockstep" and not service else None
     rejected: dict = {}
     got = {k: SeqRanges() for k in ("meas", "act", "tele")}
 
@@ -115,7 +129,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     progress = _Progress(out)
     outcome_file = Path(str(out) + ".outcome.json") if out else None
     expected = None
-    w = LogWriter(log_path)
+    w = LogWriter(log_path, spool_index=service)
     try:
         w.metadata("dstr.config", {"config": json.dumps(cfg_dict)})
         w.metadata("dstr.run", {"run_id": run_id, "transport": cfg.transport.kind, "mode": cfg.run.mode,
@@ -141,6 +155,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             drain_cap = 0.0
             close_at = float("inf")
             stop_ns = 0
+            keep_until = 0.0  # a run until stopped: frames sent after the stop are recorded until then
             while True:
                 now = time.monotonic()
                 if stop["flag"] and not draining:
@@ -155,11 +170,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
                     # seen) give the launcher a moment to hand over the run's outcome (it writes it
                     # when the loop processes have exited)
-                    outcome_until = now + 3.0
+                    outcome_until = now + (SERVICE_OUTCOME_WAIT_S if service else 3.0)
+                    if service:
+                        keep_until = now + STOP_GRACE_S
                 if draining and expected is None and outcome_file is not None and outcome_file.exists():
                     expected = _expected(outcome_file)
-                if draining and expected is not None and _have_all(got, expected):
-                    break
                 if draining and now >= close_at:
                     break
                 if draining and now >= drain_cap:
@@ -174,8 +189,13 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     # recorder that was off the CPU for a while reads its backlog before it decides.
                     now = time.monotonic()
                     quiet = now - (last_rx if last_rx is not None else t_start)
-                    if draining and quiet >= DRAIN_QUIET_S and (
-                            outcome_file is None or not seen_end or expected is not None or now >= outcome_until):
+                    # a run until stopped waits for the outcome even before an END: its realtime
+                    # controller sends none when it stops
+                    wait_outcome = (outcome_file is not None and expected is None and now < outcome_until
+                                    and (seen_end or service))
+                    if draining and expected is not None and _have_all(got, expected):
+                        break  # every frame the loop sent is in, and nothing more is queued
+                    if draining and quiet >= DRAIN_QUIET_S and not wait_outcome:
                         break
                     if last_rx is not None and quiet > idle_limit:
                         print(f"dstr record: bus idle for {idle_limit:g} s; closing the log", file=sys.stderr)
@@ -191,7 +211,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                             reject(rx, "wrong_channel")
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
-                        elif draining and msg.send_ns > stop_ns and not isinstance(msg, End):
+                        elif draining and msg.send_ns > stop_ns and not isinstance(msg, End) and \
+                                not last_rx < keep_until:
                             # sent after the stop: the backlog is taken. Not recorded; close soon,
                             # but take the ENDs a Ctrl-C to the whole group makes the loop send
                             close_at = min(close_at, last_rx + DRAIN_QUIET_S)
@@ -215,8 +236,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             # that is slow to close must not cost the log its summary if the launcher loses
             # patience and kills us.
             _store_outcome(w, out)
-            _store_realtime_timing(w, out)
-            w.metadata("dstr.log", {k: json.dumps(v) for k, v in completeness.items()})
+            windows = _store_realtime_timing(w, out)
+            w.metadata("dstr.log", {k: json.dumps(v) for k, v in {**completeness, **windows}.items()})
             w.close()
             progress.update(w.frames)
             if out:
@@ -231,7 +252,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         if out:
             save_result_dict(out, {"status": "disk_error", "message": str(exc), "counts": w.counts,
                                    "rejected": rejected, "log": str(log_path), "log_complete": False,
-                                   "disk_error_at": w.first_failed_sample,
+                                   "disk_error_at": w.first_failed_sample, "disk_on_disk": w.on_disk,
                                    **{k: v for k, v in _completeness(got, expected).items() if k != "log_complete"}})
         faulthandler.cancel_dump_traceback_later()
         return 1
@@ -318,6 +339,15 @@ DRAIN_QUIET_S = 0.5
 #: launcher waits as long as the recorder makes progress.
 DRAIN_MAX_S = 600.0
 
+#: A run until stopped: frames the loop sends within this long [s] after the recorder's own stop
+#: signal are still recorded. A signal to the whole process group reaches the recorder as it
+#: reaches the loop, which takes a moment to stop; what it sent in that moment belongs in the
+#: log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
+STOP_GRACE_S = 3.0
+#: A run until stopped: how long [s] a stopped recorder waits for the launcher's account of the
+#: frames the loop sent (it writes it once plant and controller have exited, the plant first).
+SERVICE_OUTCOME_WAIT_S = 10.0
+
 #: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
 #: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
 #: (a nice 10 process weighs ~1/9 of a nice 0 one in CFS); the recorder catches up from its
@@ -385,17 +415,23 @@ def _store_outcome(w: LogWriter, out: str | None) -> None:
     w.metadata("dstr.outcome", {k: v for k, v in data.items()})
 
 
-def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
+def _store_realtime_timing(w: LogWriter, out: str | None) -> dict:
     """Real-time runs: write the controller's per-cycle timing and the plant's applied actuations.
 
     The loop processes write their records when they exit, before the
     launcher stops the recorder, so they are read from the run directory here
-    (off the control loop) instead of being sent over the bus every cycle.
+    (off the control loop) instead of being sent over the bus every cycle. Of a
+    run until stopped they hold the last ``run.window_samples`` cycles and
+    actuations; returns what the channels cover, for the ``dstr.log`` record:
+    ``timing_cycles`` ([first, last] cycle) and ``applied_events`` ([first, last]
+    actuation applied, counted from 0), each with ``*_window`` true when earlier
+    ones were not kept.
     """
     if not out:
-        return
+        return {}
     import numpy as np
 
+    cover: dict = {}
     run_dir = Path(out).parent
     c, p = run_dir / "controller.npz", run_dir / "plant.npz"
     if c.exists():
@@ -405,8 +441,14 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
 
             col = {n: i for i, n in enumerate(LOG_COLUMNS)}
             L = res["log"]
-            for k in np.flatnonzero(np.isfinite(L[:, 0])):
-                row = L[k]
+            first = int(res.get("log_first", 0))  # row i is cycle first + i
+            rows = np.flatnonzero(np.isfinite(L[:, 0]))
+            if rows.size:
+                cover["timing_cycles"] = [first + int(rows[0]), first + int(rows[-1])]
+            cover["timing_window"] = first > 0
+            for i in rows:
+                k = first + int(i)
+                row = L[i]
                 t_ns = int(row[col["wall_s"]] * 1e9)
                 w.write("timing", {"seq": int(k), "meas_seq": int(row[col["meas_seq"]]),
                                    "wake_late_s": float(row[col["wake_late_s"]]),
@@ -422,7 +464,12 @@ def _store_realtime_timing(w: LogWriter, out: str | None) -> None:
         if "events" in res:
             ev = np.asarray(res["events"]).reshape(-1, 4)
             base = int(res.get("t0_ns", 0))
+            e0 = int(res.get("events_first", 0))  # row i is the (e0 + i)-th actuation applied
+            if len(ev):
+                cover["applied_events"] = [e0, e0 + len(ev) - 1]
+            cover["applied_window"] = e0 > 0
             for i, (ta, u, tm, lat) in enumerate(ev):
                 t_ns = base + int(ta * 1e9)
                 w.write("applied", {"t_apply": float(ta), "u": float(u), "t_meas": float(tm), "latency_s": float(lat)},
-                        t_ns, t_ns, i)
+                        t_ns, t_ns, e0 + i)
+    return cover

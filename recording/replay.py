@@ -11,7 +11,7 @@ from __future__ import annotations
 from controller.command import command_value
 from controller.kernel import DirectSTR, kernel_step
 from recording.mcaplog import LogData, log_arrays
-from study.system import command_from_config, design_from_config
+from study.system import build_system, command_from_config, design_from_config
 
 __all__ = ["replay_log", "replay_text"]
 
@@ -44,8 +44,9 @@ def replay_log(L: LogData, cfg) -> dict:
         u = kernel_step(k_.coef, st, meas["x1"], meas["x2"], r)
         if act["u"] != u:
             return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "u", "logged": act["u"], "replayed": u}}
+    N = build_system(cfg).N  # None: a run until stopped has no expected length
     return {"ok": a.n > 0, "samples": a.n, "mismatch": None, "log_complete": L.complete,
-            "expected_samples": int(round(cfg.simulation.duration / h)) + 1}
+            "expected_samples": None if N is None else N + 1}
 
 
 def replay_text(res: dict) -> str:

@@ -68,7 +68,7 @@ def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarr
         "missing_first": {k: v[:10] for k, v in a.missing.items() if v},
         "rejected": _count(r["reason"] for r in L.messages.get("rejected", [])),
         "samples": a.n,
-        "expected_samples": sys_.N + 1,
+        "expected_samples": None if sys_.N is None else sys_.N + 1,  # None: a run until stopped
         "theta_star": [float(v) for v in sys_.theta_star],
     }
     V = np.zeros(0)
@@ -79,7 +79,7 @@ def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarr
         summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                         "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
                         "latency": _hops(a)})
-        if a.n < sys_.N + 1:
+        if sys_.N is not None and a.n < sys_.N + 1:
             summary["note"] = (f"log holds samples 0..{a.n - 1} of 0..{sys_.N}; metrics (tail window "
                                f"included) are over the samples present")
     ends = L.messages.get("end", [])
@@ -249,7 +249,8 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
 def report_text(s: dict) -> str:
     """The human summary of :func:`report_log`'s dict."""
     lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
-             f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of {s['expected_samples']}",
+             f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of "
+             f"{s['expected_samples'] if s['expected_samples'] is not None else '(a run until stopped)'}",
              f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
     lines.append("  rejected frames in the log, by reason: "
                  + (", ".join(f"{k} {v}" for k, v in sorted(s["rejected"].items())) or "none"))

@@ -5,6 +5,10 @@ the MCAP recorder, the same interrupt handling), different services. The summary
 (overruns, wake-up lateness, sensor-to-actuator latency, step compute time,
 measurement age) and compares the tracking figures with the exact sampled
 loop at tau = the measured median latency.
+
+A run until stopped (``simulation.duration = inf``) keeps a window of its last
+cycles: the figures are over that window (``metrics_window``, in cycles), and
+there is no finite sampled loop to compare with.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import numpy as np
 from typing import TYPE_CHECKING
 
 from study.metrics import closed_loop_metrics
-from study.system import build_system
+from study.system import build_system, until_stopped
 
 if TYPE_CHECKING:
     from dstr.config import Config
@@ -40,6 +44,11 @@ def realtime_summary(cfg: "Config", plant: dict | None, ctrl: dict | None, compa
     log = np.asarray(ctrl["log"])
     ran = np.isfinite(log[:, 0])
     L = log[ran]
+    service = until_stopped(cfg)
+    if service and L.shape[0]:
+        rows = np.flatnonzero(ran)
+        first = int(ctrl.get("log_first", 0))  # row i of the log is cycle first + i
+        out["metrics_window"] = [first + int(rows[0]), first + int(rows[-1])]
     col = {n: i for i, n in enumerate(LOG_COLUMNS)}
     ev = np.asarray(plant["events"]).reshape(-1, 4)
     lat = ev[:, 3] if ev.size else np.zeros(0)
@@ -77,8 +86,10 @@ def realtime_summary(cfg: "Config", plant: dict | None, ctrl: dict | None, compa
         m, _ = closed_loop_metrics(x, xm, th, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
                                    lim.x_bound, lim.theta_bound)
         out.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
-                    "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": int(L.shape[0])})
-        if compare and out["latency_p50_s"] is not None:
+                    "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged,
+                    # a window's rows are not the run's steps: those are the cycles that ran
+                    "steps": int(ctrl["cycles"]) if service else int(L.shape[0])})
+        if compare and out["latency_p50_s"] is not None and not service:
             from study.sampled import run_single
 
             tau_eq = cfg.simulation.tau + 0.0  # injected latency is inside the measured one already

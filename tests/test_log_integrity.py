@@ -66,12 +66,17 @@ def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, t
     assert msg.startswith("log disk full at sample "), msg
     k = int(msg.split("at sample ")[1].split(":")[0])
     assert 0 < k < 4001, msg
-    # the summary names what is missing: every sample from k on, per channel
-    assert out["log_missing"]["meas"] == [[k, 4000]], out["log_missing"]
-    # what was written stays readable, up to the last complete chunk: samples 0..k-1 at least in part
+    # what was written stays readable, up to the last complete chunk, and the summary names
+    # exactly what is not there: every frame after it, per channel; sample k is the first that
+    # some channel misses
     L = read_log(log)
-    have = _seqs(L, "meas")
-    assert have and have[0][0] == 0 and have[-1][1] < k, (have, k)
+    firsts = []
+    for key in ("meas", "act", "tele"):
+        have = _seqs(L, key)
+        assert have and have[0][0] == 0 and len(have) == 1, (key, have)
+        assert out["log_missing"][key] == [[have[0][1] + 1, 4000]], (key, have, out["log_missing"])
+        firsts.append(have[0][1] + 1)
+    assert k == min(firsts), (k, firsts)
     r = _dstr("report", str(log), "--json")
     assert r.returncode == 0, r.stderr[-2000:]
 

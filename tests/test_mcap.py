@@ -32,6 +32,7 @@ def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transpo
     cfg, o = lockstep_runs["seed_10s", transport]
     n = o.steps
     seqs: dict = {t: set() for t in TOPICS.values()}
+    rejected: list = []
     with open(o.log, "rb") as f:
         r = make_reader(f)
         summary = r.get_summary()
@@ -47,10 +48,14 @@ def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transpo
                 assert message.publish_time == body["send_ns"]
                 assert message.log_time >= message.publish_time - 5_000_000  # one clock (5 ms slack)
                 assert abs(body["t"] - body["seq"] * cfg.simulation.h) < 1e-9
-            seqs[channel.topic].add(body["seq"])
+            if "seq" in body:
+                seqs[channel.topic].add(body["seq"])
+            else:
+                rejected.append(body)
         md = {m.name: m.metadata for m in r.iter_metadata()}
     for topic in (TOPICS["meas"], TOPICS["act"], TOPICS["tele"]):
         assert seqs[topic] == set(range(n)), f"{topic}: {n - len(seqs[topic])} missing"
+    assert not rejected, rejected[:5]  # nothing on the run's bus failed validation
     assert {"dstr.config", "dstr.run", "dstr.versions"} <= set(md)
     assert json.loads(md["dstr.config"]["config"])["transport"]["kind"] == transport
 
