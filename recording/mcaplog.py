@@ -149,6 +149,7 @@ class LogWriter:
         self._last: dict = {}  # the newest seq handed to the writer, per channel
         #: the newest seq per channel that reached the file (a chunk holding it was written)
         self.on_disk: dict = {}
+        self._good = 0  # file offset up to which on_disk is known
         self._delay = float(os.environ.get(FLUSH_DELAY_ENV, "0") or 0.0)
         with self._guard():
             self._w.start(profile="", library="dstr")
@@ -169,12 +170,31 @@ class LogWriter:
             except OSError as exc:
                 if isinstance(exc, DiskError):
                     raise
+                self._scan_tail()
                 self.first_failed_sample = min(self.on_disk.get(k, -1) for k in ("meas", "act", "tele")) + 1
                 what = "log disk full" if exc.errno == errno.ENOSPC else f"log write failed ({exc.strerror})"
                 raise DiskError(exc.errno, f"{what} at sample {self.first_failed_sample}: {self.path}",
                                 self.first_failed_sample) from None
 
         return guard()
+
+    def _scan_tail(self) -> None:
+        """After a failed write: read what reached the file past the last known chunk (a write
+        that failed part-way may have written whole chunks first) and bring ``on_disk`` up to it.
+        At most the few chunks of one failed write are read."""
+        from mcap.records import Message
+        from mcap.stream_reader import StreamReader
+
+        key_of = {cid: k for k, cid in self._ids.items()} if hasattr(self, "_ids") else {}
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._good)
+                for rec in StreamReader(f, skip_magic=True).records:
+                    if isinstance(rec, Message) and rec.channel_id in key_of:
+                        k = key_of[rec.channel_id]
+                        self.on_disk[k] = max(self.on_disk.get(k, -1), rec.sequence)
+        except Exception:  # the torn record at the end: everything before it is counted
+            pass
 
     def metadata(self, name: str, data: dict) -> None:
         """Write a metadata record (values become strings)."""
@@ -195,6 +215,7 @@ class LogWriter:
         self._last[key] = seq
         if self._f.written != before:  # a chunk, this message included, went to the file
             self.on_disk = dict(self._last)
+            self._good = self._f.written
         self.counts[key] += 1
         self.frames += 1
 
@@ -208,6 +229,7 @@ class LogWriter:
             self._w.flush()
             self._f.flush()
         self.on_disk = dict(self._last)
+        self._good = self._f.written
 
     def close(self) -> None:
         """Write the summary and footer (idempotent)."""

@@ -483,9 +483,13 @@ def test_injected_bad_frames_never_reach_the_loop_and_are_counted(injected_runs,
                 assert c.get(k, 0) >= want, (side, k, c)  # plus late replays of ours
             else:
                 assert c.get(k, 0) == want, (side, k, c, want)  # every injected frame, no other
-        assert c.get("duplicate", 0) >= 1, (side, c)
+        # each replay of a genuine frame reaches its receiver as a duplicate (the loop has not
+        # moved on yet) or as stale (it has): which one is the race, that each is counted is not
+        replays = inj.sent.get((side, "replay"), 0)
+        assert replays >= 1, (side, inj.sent)
+        assert c.get("duplicate", 0) + c.get("stale", 0) >= inj.sent.get((side, "stale"), 0) + replays, (side, c)
     text = summary_text(o, build_system(cfg))
-    for k in CODEC_KINDS + ("out_of_order", "wrong_channel", "stale", "duplicate"):
+    for k in CODEC_KINDS + ("out_of_order", "wrong_channel", "stale"):
         assert k in text
     print(f"{kind}: {inj.rounds} rounds, {inj.replays} replays; counters {o.counters}")
 
