@@ -57,14 +57,22 @@ def load_log(path: str):
     return L, cfg
 
 
+def _load_or_say(command: str, path: str):
+    """:func:`load_log`, or None after one line on stderr naming the file and the problem."""
+    try:
+        return load_log(path)
+    except LogInputError as exc:
+        print(f"dstr {command}: {exc}", file=sys.stderr)
+        return None
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from recording.report import report_log, report_text, write_csv, write_plots
 
-    try:
-        L, cfg = load_log(args.log)
-    except LogInputError as exc:
-        print(f"dstr report: {exc}", file=sys.stderr)
+    loaded = _load_or_say("report", args.log)
+    if loaded is None:
         return EXIT_USAGE
+    L, cfg = loaded
     summary, sys_, a, V = report_log(L, cfg, args.log)
     if args.csv and a.n:
         write_csv(args.csv, sys_, a, V)
@@ -78,11 +86,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from recording.replay import replay_log, replay_text
 
-    try:
-        L, cfg = load_log(args.log)
-    except LogInputError as exc:
-        print(f"dstr replay: {exc}", file=sys.stderr)
+    loaded = _load_or_say("replay", args.log)
+    if loaded is None:
         return EXIT_USAGE
+    L, cfg = loaded
     res = replay_log(L, cfg)
     res["log"] = args.log
     emit(res, args.json, lambda: replay_text(res))

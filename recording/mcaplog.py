@@ -151,7 +151,8 @@ class LogWriter:
         self.on_disk: dict = {}
         self._good = 0  # file offset up to which on_disk is known
         self._delay = float(os.environ.get(FLUSH_DELAY_ENV, "0") or 0.0)
-        with self._guard():
+        self._io = _DiskGuard(self)  # one guard for every write: the recorder writes per frame
+        with self._io:
             self._w.start(profile="", library="dstr")
             self._ids = {}
             for key, topic in TOPICS.items():
@@ -159,24 +160,15 @@ class LogWriter:
                 self._ids[key] = self._w.register_channel(topic, "json", sid, metadata={})
         self.counts = {k: 0 for k in TOPICS}
 
-    def _guard(self):
-        import contextlib
+    def _disk_error(self, exc: OSError) -> DiskError:
+        """The :class:`DiskError` for a failed write, naming the first sample not on disk."""
         import errno
 
-        @contextlib.contextmanager
-        def guard():
-            try:
-                yield
-            except OSError as exc:
-                if isinstance(exc, DiskError):
-                    raise
-                self._scan_tail()
-                self.first_failed_sample = min(self.on_disk.get(k, -1) for k in ("meas", "act", "tele")) + 1
-                what = "log disk full" if exc.errno == errno.ENOSPC else f"log write failed ({exc.strerror})"
-                raise DiskError(exc.errno, f"{what} at sample {self.first_failed_sample}: {self.path}",
-                                self.first_failed_sample) from None
-
-        return guard()
+        self._scan_tail()
+        self.first_failed_sample = min(self.on_disk.get(k, -1) for k in ("meas", "act", "tele")) + 1
+        what = "log disk full" if exc.errno == errno.ENOSPC else f"log write failed ({exc.strerror})"
+        return DiskError(exc.errno, f"{what} at sample {self.first_failed_sample}: {self.path}",
+                         self.first_failed_sample)
 
     def _scan_tail(self) -> None:
         """After a failed write: read what reached the file past the last known chunk (a write
@@ -198,7 +190,7 @@ class LogWriter:
 
     def metadata(self, name: str, data: dict) -> None:
         """Write a metadata record (values become strings)."""
-        with self._guard():
+        with self._io:
             self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
             self._f.flush()
 
@@ -209,7 +201,7 @@ class LogWriter:
     def write_json(self, key: str, data: bytes, log_time: int, publish_time: int, seq: int) -> None:
         """Append one message whose body is already UTF-8 JSON."""
         before = self._f.written
-        with self._guard():
+        with self._io:
             self._w.add_message(self._ids[key], log_time=log_time, data=data,
                                 publish_time=publish_time, sequence=seq & 0xFFFFFFFF)
         self._last[key] = seq
@@ -225,7 +217,7 @@ class LogWriter:
             import time
 
             time.sleep(self._delay)
-        with self._guard():
+        with self._io:
             self._w.flush()
             self._f.flush()
         self.on_disk = dict(self._last)
@@ -237,7 +229,7 @@ class LogWriter:
             return
         self._closed = True
         try:
-            with self._guard():
+            with self._io:
                 self._w.finish()
                 self._f.close()
         except DiskError:
@@ -260,6 +252,24 @@ class LogWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class _DiskGuard:
+    """``with`` block around the writer's I/O: an ``OSError`` leaves it as the writer's
+    :class:`DiskError` (made once, reused for every write)."""
+
+    __slots__ = ("_w",)
+
+    def __init__(self, w: "LogWriter") -> None:
+        self._w = w
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, typ, exc, tb) -> bool:
+        if exc is not None and isinstance(exc, OSError) and not isinstance(exc, DiskError):
+            raise self._w._disk_error(exc) from None
+        return False
 
 
 class _Sink:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import faulthandler
 import json
+import os
 import signal
 import sys
 import time
@@ -268,22 +269,16 @@ class _Progress:
     waits for the recorder while this grows)."""
 
     def __init__(self, out: str | None) -> None:
-        import os
-
         self._fd = None
         if out:
             self._fd = os.open(str(out) + ".progress", os.O_RDWR | os.O_CREAT, 0o644)
             self.update(0)
 
     def update(self, frames: int) -> None:
-        import os
-
         if self._fd is not None:
             os.pwrite(self._fd, int(frames).to_bytes(8, "little"), 0)
 
     def close(self) -> None:
-        import os
-
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
