@@ -1,14 +1,24 @@
-"""Lockstep steps per second per transport, beside the raw transport round trip.
+"""Lockstep steps per second per transport, beside the raw transport round trip, and where a
+step's time goes.
 
 Usage::
 
-    python bench/lockstep.py [--json] [--duration S] [--repeat R]
+    python bench/lockstep.py [--json] [--duration S] [--repeat R] [--transports inproc,zenoh,can]
+                             [--waits block,spin]
 
-The seed config (h = 1 ms, 40 s: 40,001 lockstep steps) runs with the plant
-and the controller as separate processes (inproc: two threads) and no
-recorder; the round trip is `bus.roundtrip.measure_roundtrip` against an echo
-process over the same transport. Medians over ``--repeat`` runs. Everything
-stays on loopback and every run is bounded by the services' timeouts.
+The seed config (h = 1 ms, 40 s: 40,001 lockstep steps) runs with the plant and the
+controller as separate processes (inproc: two threads) and no recorder, once per plant
+wait mode (``run.lockstep_wait``). The raw round trip is `bus.roundtrip.measure_roundtrip`
+against an echo process over the same transport, with this side blocking and with this side
+spinning (the echo blocks, as the controller does): the spinning figure is the wire's rate on
+this machine. Medians over ``--repeat`` runs, all in the same invocation.
+
+The breakdown splits one step of the median run with the timestamps the services keep
+(``time.time_ns``, one clock on one host): measurement on the wire (plant send -> controller
+receive), controller (receive -> actuation send: decode, kernel, encode, two sends), actuation
+on the wire (controller send -> plant receive) and plant (receive -> next measurement send:
+decode, exact step, encode). Everything stays on loopback and every run is bounded by the
+services' timeouts.
 """
 
 from __future__ import annotations
@@ -20,6 +30,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bus.ports import free_udp_port, unixsock_endpoint  # noqa: E402
@@ -28,32 +40,54 @@ from bus.settings import CanSettings, InprocSettings, ZenohSettings  # noqa: E40
 from dstr.config import load_config, with_overrides  # noqa: E402
 from dstr.launcher import run  # noqa: E402
 
-__all__ = ["main", "lockstep_rate", "raw_roundtrip"]
+__all__ = ["main", "lockstep_rate", "raw_roundtrip", "breakdown"]
 
 ROOT = Path(__file__).resolve().parent.parent
+HOPS = ("meas_wire_us", "controller_us", "act_wire_us", "plant_us")
 
 
-def lockstep_rate(transport: str, duration: float, record: bool = False, log_dir: str | None = None) -> dict:
-    """One lockstep run of the seed config; returns steps, steps/s and status."""
+def breakdown(plant: dict, controller: dict) -> dict:
+    """Median and p99 [µs] of each hop of a lockstep step, from the services' timestamps."""
+    ms = np.asarray(plant["meas_send_ns"], dtype=np.int64)
+    ar = np.asarray(plant["act_recv_ns"], dtype=np.int64)
+    mr = np.asarray(controller["meas_recv_ns"], dtype=np.int64)
+    cs = np.asarray(controller["act_send_ns"], dtype=np.int64)
+    n = min(len(ms), len(ar), len(mr), len(cs)) - 1
+    hops = {
+        "meas_wire_us": mr[:n] - ms[:n],
+        "controller_us": cs[:n] - mr[:n],
+        "act_wire_us": ar[:n] - cs[:n],
+        "plant_us": ms[1:n + 1] - ar[:n],
+    }
+    return {k: {"p50": float(np.median(v)) / 1e3, "p99": float(np.percentile(v, 99)) / 1e3}
+            for k, v in hops.items()}
+
+
+def lockstep_rate(transport: str, duration: float, record: bool = False, log_dir: str | None = None,
+                  wait: str | None = None) -> dict:
+    """One lockstep run of the seed config; returns steps, steps/s, the log and the breakdown."""
     cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=transport, duration=duration,
-                         log_dir=log_dir)
+                         log_dir=log_dir, lockstep_wait=wait)
     o = run(cfg, record=record)
     if o.status != "complete":
         raise RuntimeError(f"{transport} run failed: {o.status} {o.messages}")
-    return {"steps": o.steps, "steps_per_s": o.steps_per_s, "log": o.log}
+    return {"steps": o.steps, "steps_per_s": o.steps_per_s, "log": o.log, "wall_s": o.wall_s,
+            "breakdown": breakdown(o.plant, o.controller)}
 
 
-def raw_roundtrip(transport: str, n: int) -> dict:
-    """Raw 48-byte frame round trip against an echo peer on ``transport``."""
+def raw_roundtrip(transport: str, n: int, wait: str = "block") -> dict:
+    """Raw 48-byte frame round trip against a blocking echo peer on ``transport``;
+    ``wait`` is how this side waits for the echo."""
     if transport == "inproc":
-        return measure_roundtrip(lambda role: InprocSettings(hub_name="bench-lockstep"), n)
+        return measure_roundtrip(lambda role: InprocSettings(hub_name="bench-lockstep"), n, wait=wait)
     if transport == "can":
         port = free_udp_port()
-        return measure_roundtrip(lambda role: CanSettings(port=port), n)
+        return measure_roundtrip(lambda role: CanSettings(port=port), n, wait=wait)
     with tempfile.TemporaryDirectory(prefix="dstr-b-", dir="/tmp") as tmp:
         ep = {r: unixsock_endpoint(tmp, r) for r in ("main", "echo")}
         other = {"main": "echo", "echo": "main"}
-        return measure_roundtrip(lambda role: ZenohSettings(listen=(ep[role],), connect=(ep[other[role]],)), n)
+        return measure_roundtrip(lambda role: ZenohSettings(listen=(ep[role],), connect=(ep[other[role]],)), n,
+                                 wait=wait)
 
 
 def main(argv=None) -> int:
@@ -62,30 +96,44 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--transports", default="inproc,zenoh,can")
+    ap.add_argument("--waits", default="block,spin", help="plant wait modes to run (run.lockstep_wait)")
+    ap.add_argument("--roundtrips", type=int, default=5000)
     args = ap.parse_args(argv)
+    waits = [w for w in args.waits.split(",") if w]
     rows = {}
     for tr in args.transports.split(","):
-        rates = [lockstep_rate(tr, args.duration)["steps_per_s"] for _ in range(args.repeat)]
-        rt = raw_roundtrip(tr, 5000)
-        steps = int(round(args.duration / 0.001)) + 1
-        rows[tr] = {
-            "steps": steps,
-            "lockstep_steps_per_s": statistics.median(rates),
-            "lockstep_runs": [round(r, 1) for r in rates],
-            "lockstep_step_us": 1e6 / statistics.median(rates),
-            "raw_rtt_p50_us": rt["rtt_p50_s"] * 1e6,
-            "raw_rtt_p99_us": rt["rtt_p99_s"] * 1e6,
-            "raw_roundtrips_per_s": rt["roundtrips_per_s"],
-            "overhead_us": 1e6 / statistics.median(rates) - rt["rtt_p50_s"] * 1e6,
-        }
+        row: dict = {"steps": int(round(args.duration / 0.001)) + 1}
+        for wait in ("block", "spin"):
+            # interleaved with the lockstep runs below is not needed: one raw figure per wait
+            rts = [raw_roundtrip(tr, args.roundtrips, wait) for _ in range(args.repeat)]
+            row[f"raw_{wait}_roundtrips_per_s"] = statistics.median(r["roundtrips_per_s"] for r in rts)
+            row[f"raw_{wait}_rtt_p50_us"] = statistics.median(r["rtt_p50_s"] for r in rts) * 1e6
+            row[f"raw_{wait}_rtt_p99_us"] = statistics.median(r["rtt_p99_s"] for r in rts) * 1e6
+        for wait in waits:
+            runs = [lockstep_rate(tr, args.duration, wait=wait) for _ in range(args.repeat)]
+            rates = [r["steps_per_s"] for r in runs]
+            med = sorted(runs, key=lambda r: r["steps_per_s"])[len(runs) // 2]
+            row[f"lockstep_{wait}_steps_per_s"] = statistics.median(rates)
+            row[f"lockstep_{wait}_runs"] = [round(r, 1) for r in rates]
+            row[f"breakdown_{wait}"] = med["breakdown"]
+        best = max((row[f"lockstep_{w}_steps_per_s"] for w in waits), default=float("nan"))
+        row["ratio_to_raw_spin"] = best / row["raw_spin_roundtrips_per_s"]
+        rows[tr] = row
     if args.json:
         print(json.dumps({"lockstep": rows}))
-    else:
-        print(f"{'transport':<10} {'steps':>6} {'lockstep steps/s':>17} {'us/step':>8} {'raw RTT p50 us':>15} "
-              f"{'raw RTT p99 us':>15} {'our overhead us':>16}")
-        for tr, r in rows.items():
-            print(f"{tr:<10} {r['steps']:>6} {r['lockstep_steps_per_s']:>17,.0f} {r['lockstep_step_us']:>8.1f} "
-                  f"{r['raw_rtt_p50_us']:>15.1f} {r['raw_rtt_p99_us']:>15.1f} {r['overhead_us']:>16.1f}")
+        return 0
+    print(f"{'transport':<9} {'raw block rt/s':>14} {'raw spin rt/s':>13} "
+          + " ".join(f"{'lockstep ' + w + ' steps/s':>22}" for w in waits) + f" {'best/raw spin':>13}")
+    for tr, r in rows.items():
+        print(f"{tr:<9} {r['raw_block_roundtrips_per_s']:>14,.0f} {r['raw_spin_roundtrips_per_s']:>13,.0f} "
+              + " ".join(f"{r[f'lockstep_{w}_steps_per_s']:>22,.0f}" for w in waits)
+              + f" {r['ratio_to_raw_spin']:>13.2f}")
+    print("\nwhere a step goes (median run), p50 / p99 [us]")
+    print(f"{'transport':<9} {'wait':<6} " + " ".join(f"{h[:-3]:>16}" for h in HOPS))
+    for tr, r in rows.items():
+        for w in waits:
+            b = r[f"breakdown_{w}"]
+            print(f"{tr:<9} {w:<6} " + " ".join(f"{b[h]['p50']:>7.1f} / {b[h]['p99']:>6.0f}" for h in HOPS))
     return 0
 
 

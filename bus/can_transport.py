@@ -123,11 +123,15 @@ class CanTransport(Transport):
         the run tag inside each frame).
     subscribe : frozenset of Channel
         Channels to receive; frames with other ids (own sends!) are dropped.
+    wait : {"block", "spin"}
+        "spin" polls the socket with a zero timeout (no thread of ours on the delivery path).
     """
 
+    CAN_SPIN = True
+
     def __init__(self, settings: CanSettings, run_id: str,
-                 subscribe: frozenset[Channel]) -> None:
-        super().__init__(run_id, subscribe)
+                 subscribe: frozenset[Channel], wait: str = "block") -> None:
+        super().__init__(run_id, subscribe, wait)
         self.settings = settings
         self._ids = frozenset(CAN_ID_BY_CHANNEL[c] for c in self.subscribe)
         self._bus: can.BusABC | None = None

@@ -2,8 +2,8 @@
 
 Run as a separate OS process so a test or benchmark crosses processes::
 
-    python -m bus.echo echo --settings '<json>' --run-id RUN [--max-seconds S]
-    python -m bus.echo ping --settings '<json>' --run-id RUN --n N
+    python -m bus.echo echo --settings '<json>' --run-id RUN [--max-seconds S] [--wait spin]
+    python -m bus.echo ping --settings '<json>' --run-id RUN --n N [--wait spin]
 
 ``--settings`` is :func:`bus.settings.settings_to_dict` as JSON.  Both
 print ``READY`` once their transport is open and one JSON summary line at
@@ -34,7 +34,7 @@ from typing import Any
 from bus import codec
 from bus.errors import BusError, CodecError, TransportError
 from bus.settings import TransportSettings, settings_from_dict, settings_to_dict
-from bus.transport import Channel, Transport, open_transport
+from bus.transport import WAITS, Channel, Transport, open_transport
 
 __all__ = ["serve_echo", "run_ping", "PeerProcess", "main"]
 
@@ -191,6 +191,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--reply-timeout", type=float, default=2.0, help="ping: per echo [s]")
     p.add_argument("--warmup-timeout", type=float, default=10.0, help="ping: first echo [s]")
     p.add_argument("--max-seconds", type=float, default=60.0, help="echo: lifetime bound [s]")
+    p.add_argument("--wait", choices=WAITS, default="block", help="how the peer waits for a frame")
     return p.parse_args(argv)
 
 
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     run_tag = codec.run_tag_for(args.run_id)
     subscribe = {"echo": {Channel.MEAS, Channel.END}, "ping": {Channel.ACT}}[args.role]
     try:
-        with open_transport(settings, args.run_id, frozenset(subscribe)) as tr:
+        with open_transport(settings, args.run_id, frozenset(subscribe), args.wait) as tr:
             print(READY, flush=True)
             if args.role == "echo":
                 result = serve_echo(tr, run_tag, args.max_seconds)

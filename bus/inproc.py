@@ -69,11 +69,15 @@ class InprocTransport(Transport):
         Run id; only endpoints of the same run share a hub.
     subscribe : frozenset of Channel
         Channels to receive.
+    wait : {"block", "spin"}
+        Accepted for the common interface; the hub always blocks (``wait`` reads "block").
     """
 
     def __init__(self, settings: InprocSettings, run_id: str,
-                 subscribe: frozenset[Channel]) -> None:
-        super().__init__(run_id, subscribe)
+                 subscribe: frozenset[Channel], wait: str = "block") -> None:
+        # never spins: the sender is a thread of this interpreter, and a spinning reader would
+        # hold the interpreter lock it needs for a whole switch interval (5 ms) per frame
+        super().__init__(run_id, subscribe, wait)
         self.settings = settings
         self._key = (settings.hub_name, run_id)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()

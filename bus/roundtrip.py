@@ -46,6 +46,8 @@ def measure_roundtrip(
     reply_timeout: float = 2.0,
     warmup_timeout: float = 10.0,
     run_id: str | None = None,
+    wait: str = "block",
+    echo_wait: str = "block",
 ) -> dict[str, Any]:
     """Measure the transport round trip against an echo peer.
 
@@ -63,6 +65,8 @@ def measure_roundtrip(
         Longest wait for the echo to come up [s].
     run_id : str, optional
         Run id; a unique one by default.
+    wait, echo_wait : {"block", "spin"}
+        How this side and the echo wait for a frame (:mod:`bus.transport`).
 
     Returns
     -------
@@ -79,7 +83,7 @@ def measure_roundtrip(
     peer: PeerProcess | None = None
     thread: threading.Thread | None = None
     stop = threading.Event()
-    with open_transport(main_settings, run_id, frozenset({Channel.ACT})) as main:
+    with open_transport(main_settings, run_id, frozenset({Channel.ACT}), wait) as main:
         try:
             if isinstance(echo_settings, InprocSettings):
                 echo = open_transport(echo_settings, run_id,
@@ -94,7 +98,7 @@ def measure_roundtrip(
             else:
                 bound = warmup_timeout + n * reply_timeout + 5.0
                 peer = PeerProcess("echo", echo_settings, run_id,
-                                   ["--max-seconds", str(bound)]).start()
+                                   ["--max-seconds", str(bound), "--wait", echo_wait]).start()
             ping = run_ping(main, run_tag, n, reply_timeout, warmup_timeout)
         finally:
             stop.set()

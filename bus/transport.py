@@ -16,6 +16,15 @@ Semantics shared by all backends:
   overflows).
 * ``open`` is idempotent; ``close`` is idempotent and safe before ``open``;
   a closed transport cannot be reopened.
+
+Waiting.  ``wait="block"`` (the default) sleeps in the backend until a frame
+or the timeout: the thread is woken by the backend, which on a virtual
+machine costs most of a round trip.  ``wait="spin"`` busy-polls the backend
+without sleeping until a frame or the timeout: no wake-up, at the price of
+one CPU kept at 100 % while waiting.  A backend that cannot spin without
+starving its own delivery (the in-process hub, whose sender is a thread of
+the same interpreter) blocks instead; :attr:`Transport.wait` says which
+mode is in effect.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import enum
 import importlib
 import math
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -35,7 +45,10 @@ from bus.settings import CanSettings, InprocSettings, ZenohSettings
 if TYPE_CHECKING:
     from bus.settings import TransportSettings
 
-__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout", "channel_index"]
+__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout", "channel_index", "WAITS"]
+
+#: Receive wait modes (see the module doc).
+WAITS = ("block", "spin")
 
 
 class Channel(enum.Enum):
@@ -117,9 +130,17 @@ class Transport(abc.ABC):
         Run this endpoint belongs to.
     subscribe : frozenset of Channel
         Channels :meth:`recv` returns.
+    wait : {"block", "spin"}
+        How :meth:`recv` waits (module doc); fixed for the transport's life.
     """
 
-    def __init__(self, run_id: str, subscribe: frozenset[Channel]) -> None:
+    #: Whether the backend delivers while its reader busy-polls (no interpreter thread of ours
+    #: needed on the delivery path); a backend that cannot blocks in "spin" mode.
+    CAN_SPIN = False
+
+    def __init__(self, run_id: str, subscribe: frozenset[Channel], wait: str = "block") -> None:
+        if wait not in WAITS:
+            raise TransportConfigError(f"wait: must be one of {', '.join(WAITS)}, got {wait!r}")
         if not isinstance(run_id, str) or not run_id:
             raise TransportConfigError("run_id: must be a non-empty string")
         subscribe = frozenset(subscribe)
@@ -127,6 +148,8 @@ class Transport(abc.ABC):
             raise TransportConfigError("subscribe: must contain only Channel members")
         self.run_id = run_id
         self.subscribe = subscribe
+        #: the wait mode in effect: "spin" only where the backend can
+        self.wait = "spin" if wait == "spin" and self.CAN_SPIN else "block"
         self._state = "new"  # new -> open -> closed
         self._lock = threading.Lock()
         # frames of other channels taken by poll_latest_into, for recv
@@ -218,7 +241,20 @@ class Transport(abc.ABC):
             raise TransportClosed(f"recv on a {self._state} {type(self).__name__}")
         if self._aside:
             return self._aside.popleft()
+        if self.wait == "spin" and timeout > 0.0:
+            return self._spin(timeout)
         return self._recv(timeout)
+
+    def _spin(self, timeout: float) -> Received | None:
+        """Busy-poll the backend for up to ``timeout`` [s] (loop-safe: no sleep, no wake-up)."""
+        deadline = time.monotonic() + timeout
+        recv = self._recv
+        while True:
+            rx = recv(0.0)
+            if rx is not None:
+                return rx
+            if time.monotonic() >= deadline:
+                return None
 
     def poll_latest_into(self, channel: Channel, buf: bytearray) -> int:
         """Non-blocking: take every pending frame and keep the newest of ``channel``.
@@ -300,7 +336,8 @@ _BACKENDS = (
 
 
 def open_transport(
-    settings: "TransportSettings", run_id: str, subscribe: frozenset[Channel]
+    settings: "TransportSettings", run_id: str, subscribe: frozenset[Channel], wait: str = "block",
+    **backend: object,
 ) -> Transport:
     """Build (but do not open) the transport chosen by the settings type.
 
@@ -312,6 +349,10 @@ def open_transport(
         Run identifier (part of keys / hub name; frames also carry its tag).
     subscribe : frozenset of Channel
         Channels to receive.
+    wait : {"block", "spin"}
+        How :meth:`Transport.recv` waits (module doc).
+    **backend
+        Options of the chosen backend only (e.g. Zenoh's ``queue_frames``).
 
     Returns
     -------
@@ -322,5 +363,5 @@ def open_transport(
     for settings_type, module_name, class_name in _BACKENDS:
         if isinstance(settings, settings_type):
             module = importlib.import_module(module_name)
-            return getattr(module, class_name)(settings, run_id, subscribe)
+            return getattr(module, class_name)(settings, run_id, subscribe, wait, **backend)
     raise TransportConfigError(f"settings: unsupported type {type(settings).__name__}")

@@ -53,6 +53,9 @@ _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
 BLOCK_CLOSE_US = 1_000_000
 #: ``queue/size/data`` [batches of up to 64 KiB]
 TX_QUEUE_BATCHES = 16
+#: capacity of the subscriber's FIFO in "spin" mode [frames]; when full, zenoh's receive
+#: thread waits for room (backpressure, never a drop). Lockstep has 1-2 frames in flight.
+FIFO_FRAMES = 4096
 _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
 
 
@@ -211,11 +214,27 @@ class ZenohTransport(Transport):
         Run identifier, one key chunk (no ``/ * $ ? #`` or whitespace).
     subscribe : frozenset of Channel
         Channels to receive.
+    queue_frames : int
+        "block" only: most frames the receive queue holds (0: unbounded). A frame that
+        arrives at a full queue is dropped and counted in :attr:`dropped` (per channel):
+        a reader that falls behind costs memory up to this bound, never the senders' time.
+    wait : {"block", "spin"}
+        "block": a Python callback on zenoh's thread queues each frame and wakes the reader.
+        "spin": frames wait in zenoh's own FIFO (no Python thread on the delivery path, so
+        the reader's busy poll never competes for the interpreter lock) and are taken by
+        ``try_recv``.
     """
 
+    CAN_SPIN = True
+
     def __init__(self, settings: ZenohSettings, run_id: str,
-                 subscribe: frozenset[Channel]) -> None:
-        super().__init__(run_id, subscribe)
+                 subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0) -> None:
+        super().__init__(run_id, subscribe, wait)
+        if not (isinstance(queue_frames, int) and queue_frames >= 0):
+            raise TransportConfigError(f"queue_frames: must be an int >= 0, got {queue_frames!r}")
+        self.queue_frames = queue_frames
+        #: frames dropped at a full receive queue, per channel name
+        self.dropped = {ch.value: 0 for ch in Channel}
         if _BAD_CHUNK_CHARS.intersection(run_id):
             raise TransportConfigError(
                 f"run_id: {run_id!r} must be one key chunk (no '/', '*', '$', '?', '#', blanks)"
@@ -226,6 +245,8 @@ class ZenohTransport(Transport):
         self._publishers: dict[Channel, Any] = {}
         self._by_index: tuple = ()  # publishers in channel_index order (the send path)
         self._subscribers: list[Any] = []
+        self._fifo = None  # the subscriber's FIFO handler in "spin" mode
+        self._by_key: dict[str, Channel] = {}
 
     def effective_settings(self) -> dict[str, Any]:
         """Exposure-related settings; see :func:`effective_settings`."""
@@ -245,16 +266,25 @@ class ZenohTransport(Transport):
                 # One wildcard subscriber for the run: separate subscribers
                 # deliver independently, which reorders frames across
                 # channels (an END overtaking the last TELE was seen here).
-                by_key = {self.key_expr(ch): ch for ch in self.subscribe}
-                put, get = self._queue.put, by_key.get
+                by_key = self._by_key = {self.key_expr(ch): ch for ch in self.subscribe}
+                put, get, size, cap = self._queue.put, by_key.get, self._queue.qsize, self.queue_frames
+                dropped = self.dropped
 
                 def on_sample(sample, _now=time.time_ns):
                     ch = get(str(sample.key_expr))
                     if ch is not None:
+                        if cap and size() >= cap:
+                            dropped[ch.value] += 1  # the reader is this far behind: say so, do not stall
+                            return
                         put((ch, sample.payload.to_bytes(), _now()))
 
-                self._subscribers.append(self._session.declare_subscriber(
-                    _subscription(self.settings, self.run_id, self.subscribe), on_sample))
+                key = _subscription(self.settings, self.run_id, self.subscribe)
+                if self.wait == "spin":
+                    sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
+                    self._fifo = sub
+                else:
+                    sub = self._session.declare_subscriber(key, on_sample)
+                self._subscribers.append(sub)
             # One publisher per channel, declared up front and reused;
             # express skips batching (one frame per control step), BLOCK
             # waits for queue room instead of dropping (see module doc).
@@ -275,6 +305,7 @@ class ZenohTransport(Transport):
         self._publishers.clear()
         self._by_index = ()
         self._subscribers.clear()
+        self._fifo = None
         session, self._session = self._session, None
         if session is not None:
             try:
@@ -290,6 +321,15 @@ class ZenohTransport(Transport):
             raise TransportError(f"zenoh put on {channel.value} failed: {exc}") from exc
 
     def _recv(self, timeout: float) -> Received | None:
+        fifo = self._fifo
+        if fifo is not None:  # "spin": the base class polls; never blocks here
+            while True:
+                sample = fifo.try_recv()
+                if sample is None:
+                    return None
+                ch = self._by_key.get(str(sample.key_expr))
+                if ch is not None:
+                    return Received(ch, sample.payload.to_bytes(), time.time_ns())
         try:
             if timeout <= 0.0:
                 if self._queue.empty():  # a raised queue.Empty would allocate on every empty poll

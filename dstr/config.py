@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -32,12 +33,15 @@ __all__ = [
     "SweepConfig",
     "Config",
     "load_config",
+    "load_written_config",
     "config_from_dict",
     "config_to_dict",
     "with_overrides",
     "with_sweep_overrides",
     "validate",
     "DEFAULT_CONFIG",
+    "LOCKSTEP_WAITS",
+    "lockstep_wait",
     "shipped_configs",
     "shipped_config_text",
     "resolve_config",
@@ -72,6 +76,26 @@ MAX_SAMPLES = 10_000_000
 #: Smallest ``run.window_samples``: the summary's tail RMS and max dV need a window of some
 #: length (1000 samples: 1 s at h = 1 ms).
 MIN_WINDOW_SAMPLES = 1000
+
+#: values of ``run.lockstep_wait``
+LOCKSTEP_WAITS = ("auto", "block", "spin")
+
+
+def lockstep_wait(cfg: "Config") -> str:
+    """The plant simulator's wait mode in lockstep, "block" or "spin" (``run.lockstep_wait``).
+
+    "auto" spins when this process may use at least 2 CPUs: a spinning plant then leaves a
+    CPU to the controller, the recorder and the transports' threads; on one CPU it would
+    take the CPU the controller needs to answer.
+    """
+    w = cfg.run.lockstep_wait
+    if w == "auto":
+        try:
+            n = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            n = os.cpu_count() or 1
+        return "spin" if n >= 2 else "block"
+    return w
 
 #: Longest wait (s) a timeout may name: every wait in this project has a timeout, and a
 #: longer one is, for a person watching a run, a hang.
@@ -209,6 +233,10 @@ class RunConfig:
     retransmit_s: float = 0.05
     timeout_periods: int = 200
     loss_action: str = "hold"
+    #: how the plant simulator waits for actuation k in lockstep: "spin" busy-polls (one CPU
+    #: at 100 %, no wake-up), "block" sleeps in the transport; "auto" spins when the process
+    #: may use at least 2 CPUs. The controller and the recorder always block.
+    lockstep_wait: str = "auto"
     late_fraction: float = 0.1
     cpu_affinity: tuple[int, ...] = ()
     sched_fifo: bool = False
@@ -402,6 +430,24 @@ def load_config(path: str | Path | None = None) -> Config:
     return cfg
 
 
+def load_written_config(path: str | Path) -> Config:
+    """Load the JSON config the launcher wrote for its children, from a :class:`Config` it had
+    validated: every key and type is checked again, the model checks of :func:`validate`
+    (the regulator design, the plant) are not, because they need SciPy and numba, which the
+    recorder never loads.
+
+    Raises
+    ------
+    ConfigError
+        Missing or unreadable file, or a key or type that is not a config's.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read the launcher's config {path}: {exc}") from None
+    return config_from_dict(data)
+
+
 #: The flags of `dstr run` that override [simulation] keys: (flag, key).
 _RUN_FLAGS = {"h": ("--h", "simulation.h"), "tau": ("--tau", "simulation.tau"),
               "duration": ("--duration", "simulation.duration")}
@@ -423,7 +469,7 @@ def with_overrides(cfg: Config, **over: Any) -> Config:
     """Return a copy with explicit overrides applied and validated.
 
     Keys: ``h``, ``tau``, ``duration`` (simulation), ``transport`` (kind),
-    ``mode`` (run mode), ``log_dir``. ``None`` values are ignored. An error that
+    ``mode`` (run mode), ``log_dir``, ``lockstep_wait`` (run). ``None`` values are ignored. An error that
     an override caused names the flag and the key (``--tau: simulation.tau ...``).
     """
     try:
@@ -439,6 +485,8 @@ def with_overrides(cfg: Config, **over: Any) -> Config:
             run = dataclasses.replace(run, mode=over["mode"])
         if over.get("log_dir") is not None:
             run = dataclasses.replace(run, log_dir=str(over["log_dir"]))
+        if over.get("lockstep_wait") is not None:
+            run = dataclasses.replace(run, lockstep_wait=over["lockstep_wait"])
         out = dataclasses.replace(cfg, simulation=sim, transport=tr, run=run)
         validate(out)
     except ConfigError as exc:
@@ -612,6 +660,9 @@ def validate(cfg: Config) -> None:
     for i, cpu in enumerate(r.cpu_affinity):
         if not 0 <= cpu <= MAX_CPU:
             raise ConfigError(f"run.cpu_affinity[{i}] must be a CPU number in 0..{MAX_CPU}, got {cpu!r}")
+    if r.lockstep_wait not in LOCKSTEP_WAITS:
+        raise ConfigError(f"run.lockstep_wait must be one of {', '.join(repr(w) for w in LOCKSTEP_WAITS)}, "
+                          f"got {r.lockstep_wait!r}")
     if r.loss_action not in ("hold", "zero"):
         raise ConfigError(f"run.loss_action must be 'hold' or 'zero', got {r.loss_action!r}")
     z = cfg.transport.zenoh

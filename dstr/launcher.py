@@ -546,6 +546,9 @@ def _log_completeness(plant: dict | None, ctrl: dict | None, rec: dict | None, m
                 out[ch] = m
         return False, out
     missing = {k: v for k, v in (rec.get("log_missing") or {}).items() if v}
+    if rec.get("queue_dropped"):
+        msgs["record"] = ("the recorder fell so far behind that its receive queue was full; dropped, not "
+                          "logged: " + ", ".join(f"{k} {v}" for k, v in rec["queue_dropped"].items()))
     return bool(rec.get("log_complete")), missing
 
 

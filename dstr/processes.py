@@ -18,10 +18,9 @@ from pathlib import Path
 from bus.codec import run_tag_for
 from bus.transport import Channel, open_transport
 from dstr.output import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK
-from dstr.config import config_to_dict, load_config
+from dstr.config import config_to_dict, load_config, load_written_config, lockstep_wait
 from dstr.endpoints import load_plan
 from recording.results import save_result
-from study.system import build_system, design_from_config
 
 __all__ = ["cmd_process", "exit_code_for", "subscriptions",
            "ignore_stop_signals", "loop_cpus", "OffLoopCpu"]
@@ -210,14 +209,14 @@ def ignore_stop_signals() -> None:
 def _window(cfg) -> dict:
     """The services' window arguments: every sample for a finite run (W = N + 1, as if there
     were no window), a ring of ``run.window_samples`` for a run until stopped."""
-    from study.system import until_stopped, window_samples
+    from study.samples import until_stopped, window_samples
 
     return {"window": window_samples(cfg), "until_stopped": until_stopped(cfg)}
 
 
 def make_plant_service(cfg, transport, run_id):
     from plant_sim.service import PlantService
-    from study.system import run_samples
+    from study.system import build_system, run_samples  # here: the recorder never loads SciPy or numba
 
     sys_ = build_system(cfg)
     if cfg.run.mode == "realtime":
@@ -236,7 +235,7 @@ def make_plant_service(cfg, transport, run_id):
 def make_controller_service(cfg, transport, run_id):
     from controller.kernel import DirectSTR
     from controller.service import ControllerService
-    from study.system import command_from_config, run_samples
+    from study.system import command_from_config, design_from_config, run_samples
 
     # The controller is built from the design alone: reference model, Q, Gamma, sgn(b).
     a = cfg.adaptation
@@ -285,7 +284,9 @@ def _die_with_parent() -> None:
 
 def cmd_process(args: argparse.Namespace) -> int:
     role = args.command
-    cfg = load_config(args.config)
+    # the recorder loads neither SciPy nor numba: it takes the validated config as written
+    cfg = (load_written_config(args.config) if role == "record" and str(args.config).endswith(".json")
+           else load_config(args.config))
     plan = load_plan(args.endpoints) if args.endpoints else None
     if plan is None:
         raise SystemExit(f"dstr {role}: --endpoints is required (the launcher provides it)")
@@ -296,7 +297,10 @@ def cmd_process(args: argparse.Namespace) -> int:
 
         return run_recorder(cfg, config_to_dict(cfg), plan["record"], args.run_id, args.log, args.out,
                             on_loop_end=ignore_stop_signals)
-    with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode)) as tr:
+    # only the lockstep plant spins: one busy-polling side removes the round trip's wake-up,
+    # two would starve the transports' threads on a 2-CPU host
+    wait = lockstep_wait(cfg) if role == "plant" and cfg.run.mode == "lockstep" else "block"
+    with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode), wait) as tr:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)
         _install_stop(service)

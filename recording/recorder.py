@@ -111,7 +111,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     signal.signal(signal.SIGINT, handler)
     tag = run_tag_for(run_id)
     h = cfg.simulation.h
-    from study.system import n_samples, until_stopped
+    from study.samples import n_samples, until_stopped
 
     service = until_stopped(cfg)
     # lockstep: every loop frame has seq <= N + 1 (N + 1: a safe-state actuation after the last
@@ -139,7 +139,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                                 "clock": "time.time_ns(): CLOCK_REALTIME, ns since the Unix epoch",
                                 "started_ns": str(time.time_ns())})
         w.metadata("dstr.versions", versions())
-        with open_transport(settings, run_id, subscribe) as tr:
+        from bus.settings import ZenohSettings
+
+        cap = int(os.environ.get(QUEUE_FRAMES_ENV, "0") or 0) or RECORDER_QUEUE_FRAMES
+        backend = {"queue_frames": cap} if isinstance(settings, ZenohSettings) else {}
+        with open_transport(settings, run_id, subscribe, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread only, after the transport's own threads have started: they
             # stay at the loop's priority and keep taking frames off the bus into memory
@@ -233,6 +237,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             if expected is None and outcome_file is not None and outcome_file.exists():
                 expected = _expected(outcome_file)
             completeness = _completeness(got, expected)
+            dropped = {k: v for k, v in getattr(tr, "dropped", {}).items() if v}
+            if dropped:
+                completeness["queue_dropped"] = dropped
+                print(f"dstr record: the receive queue was full ({cap} frames); frames dropped, not logged: "
+                      + ", ".join(f"{k} {v}" for k, v in dropped.items()), file=sys.stderr)
             # Finalise the file (and hand back the result) before the bus is closed: a transport
             # that is slow to close must not cost the log its summary if the launcher loses
             # patience and kills us.
@@ -358,6 +367,14 @@ def _lower_priority() -> None:
     except (OSError, AttributeError) as exc:  # not permitted or not POSIX: record at normal priority
         print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
 
+
+#: Most frames the recorder's Zenoh receive queue holds [frames]: ~220 MB at ~210 B per
+#: queued frame, ~350 s of 1 kHz traffic (3 frames per sample) that the recorder may fall
+#: behind by before it drops (and counts, and the log says which) rather than grow without
+#: bound. The counterpart of the CAN socket buffer below.
+RECORDER_QUEUE_FRAMES = 1 << 20
+#: Fault injection for tests: a smaller bound on the Zenoh receive queue [frames].
+QUEUE_FRAMES_ENV = "DSTR_FAULT_RECORDER_QUEUE_FRAMES"
 
 #: Receive buffer the recorder asks for on udp_multicast [bytes]. The loop's endpoints
 #: recover a lost frame by retransmission; the recorder cannot, and a 2 MiB buffer (the

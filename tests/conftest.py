@@ -50,10 +50,10 @@ def replace_sim(cfg, **kw):
 
 
 TRANSPORTS = ("inproc", "zenoh", "can")
-# The seed config shortened to 10 s (10,001 samples: bit-identity is checked at every sample, so
+# The seed config shortened to 4 s (4,001 samples: bit-identity is checked at every sample, so
 # the length adds nothing but time; test_sampled.py checks the whole 40 s in process against the
 # seed's printed figures), and a fractional latency.
-CASES = {"seed_10s": dict(duration=10.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=10.0)}
+CASES = {"seed_4s": dict(duration=4.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=10.0)}
 
 
 @pytest.fixture(scope="session")
@@ -73,14 +73,31 @@ def lockstep_runs(seed_cfg, tmp_path_factory):
     return out
 
 
-# pytest-xdist (``-n 2 --dist loadgroup`` in pyproject.toml): each test file runs on one worker,
-# so that its module fixtures are built once; the two files that share the session's lockstep
-# runs (test_lockstep.py, test_mcap.py) run on the same worker.
-_SHARED_GROUPS = {"test_lockstep.py": "lockstep_runs", "test_mcap.py": "lockstep_runs"}
+# pytest-xdist (``-n 2 --dist loadgroup`` in pyproject.toml): tests that share an expensive
+# fixture built once per worker (a session's lockstep runs, a module's runs or solutions) run on
+# one worker, so that it is built once; every other test goes to whichever worker is free.
+_SHARED_FIXTURES = {
+    "lockstep_runs": "lockstep_runs",
+    "injected_runs": "test_faults.py", "installed": "test_install.py", "rt_run": "test_realtime.py",
+    "rk4": "test_continuous.py", "ivp": "test_continuous.py", "long_multisine": "test_continuous.py",
+    "res": "test_plots.py", "singles": "test_sampled.py", "one_steps": "test_sampled.py",
+    "ref": "test_sweep.py", "conv_rows": "test_sweep.py",
+}
+
+
+#: real-time runs move every thread but the loop's off a CPU of their own and spin there: two at
+#: once (one per worker) would share that CPU and miss each other's deadlines, so they run in turn
+_REALTIME_GROUP = "realtime"
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(name, name)))
+        if item.path.name == "test_realtime.py" or "realtime" in item.name:
+            item.add_marker(pytest.mark.xdist_group(_REALTIME_GROUP))
+            continue
+        for name in getattr(item, "fixturenames", ()):
+            group = _SHARED_FIXTURES.get(name)
+            if group is not None:
+                item.add_marker(pytest.mark.xdist_group(group))
+                break

@@ -289,6 +289,8 @@ def test_inf_values(tmp_path, cli, command, keys, needles):
 # --- wrong type -------------------------------------------------------------------------------
 
 WRONG_TYPE = [
+    (dict(run__lockstep_wait="poll"), ("run.lockstep_wait must be one of", "'poll'")),
+    (dict(run__lockstep_wait=1), ("run.lockstep_wait", "int")),
     (dict(simulation__duration="abc"), ("simulation.duration must be a number", "str")),
     (dict(simulation__duration=True), ("simulation.duration must be a number", "bool")),
     (dict(simulation__duration={"a": 1.0}), ("simulation.duration must be a number", "dict")),

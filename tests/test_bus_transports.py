@@ -91,12 +91,15 @@ def _drain(tr, seconds: float) -> list[Received]:
 
 # --- all backends, endpoints in this process ----------------------------------------
 
+@pytest.mark.parametrize("wait", ["block", "spin"])
 @pytest.mark.parametrize("kind", BACKENDS)
-def test_send_recv_both_directions(kind, sockdir):
+def test_send_recv_both_directions(kind, wait, sockdir):
     run = _run_id()
     sa, sb = _pair(kind, sockdir)
-    with open_transport(sa, run, frozenset({Channel.MEAS})) as a, \
-            open_transport(sb, run, frozenset({Channel.ACT, Channel.TELE})) as b:
+    with open_transport(sa, run, frozenset({Channel.MEAS}), wait) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT, Channel.TELE}), wait) as b:
+        # the hub's sender is a thread of this interpreter: it never spins (module doc)
+        assert a.wait == b.wait == ("block" if kind == "inproc" else wait)
         before = time.time_ns()
         got = _send_until_received(b, a, Channel.MEAS, _meas(run, 1))
         assert got.channel is Channel.MEAS and isinstance(got.data, bytes)
@@ -141,9 +144,10 @@ def test_poll_of_one_channel_keeps_the_others_for_the_next_poll(kind, sockdir):
         assert a.poll_latest_into(Channel.END, got_end) == 0
 
 
+@pytest.mark.parametrize("wait", ["block", "spin"])
 @pytest.mark.parametrize("kind", BACKENDS)
-def test_recv_timeout_returns_none_in_time(kind, sockdir):
-    with open_transport(_pair(kind, sockdir)[0], _run_id(), ALL) as tr:
+def test_recv_timeout_returns_none_in_time(kind, wait, sockdir):
+    with open_transport(_pair(kind, sockdir)[0], _run_id(), ALL, wait) as tr:
         t0 = time.monotonic()
         assert tr.recv(0.2) is None
         elapsed = time.monotonic() - t0
@@ -156,6 +160,65 @@ def test_recv_timeout_returns_none_in_time(kind, sockdir):
         assert time.monotonic() - t0 < elapsed, (time.monotonic() - t0, elapsed)
         with pytest.raises(ValueError):
             tr.recv(-1.0)
+
+
+@pytest.mark.parametrize("kind", ["zenoh", "can"])
+def test_spinning_reader_gets_every_frame_in_send_order(kind, sockdir):
+    """A spinning reader takes frames from the backend's own queue (Zenoh's FIFO, the CAN
+    socket): 500 frames on two channels arrive complete and in send order, none twice."""
+    run = _run_id()
+    tag = codec.run_tag_for(run)
+    sa, sb = _pair(kind, sockdir)
+    with open_transport(sa, run, frozenset({Channel.MEAS, Channel.END}), "spin") as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        assert a.wait == "spin"
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        end = bytearray(codec.END_STRUCT.size)
+        sent = []
+        for seq in range(1, 501):
+            if seq % 50 == 0:
+                codec.pack_end_into(end, 0, tag, seq, time.time_ns(), 0)
+                b.send(Channel.END, end)
+                sent.append((Channel.END, seq))
+            else:
+                b.send(Channel.MEAS, _meas(run, seq))
+                sent.append((Channel.MEAS, seq))
+            if seq % 100 == 0:
+                time.sleep(0.01)  # CAN over udp_multicast drops only when its ~1 MiB buffer overflows
+        got = []
+        deadline = time.monotonic() + 10.0
+        while len(got) < len(sent) and time.monotonic() < deadline:
+            rx = a.recv(0.5)
+            if rx is not None:
+                got.append((rx.channel, codec.decode(rx.data, tag).seq))
+        assert got == sent
+
+
+def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir):
+    """A reader that never reads (a starved recorder) holds at most ``queue_frames`` frames: the
+    oldest stay, in order, and every later one is counted as dropped, so the log can say so."""
+    run = _run_id()
+    sa, sb = _pair("zenoh", sockdir)
+    with open_transport(sa, run, frozenset({Channel.MEAS}), queue_frames=10) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        for seq in range(1, 51):
+            b.send(Channel.MEAS, _meas(run, seq))
+        deadline = time.monotonic() + 10.0
+        while a.dropped["meas"] < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert a.dropped == {"meas": 40, "act": 0, "tele": 0, "end": 0}
+        got = [codec.decode(rx.data, codec.run_tag_for(run)).seq for rx in _drain(a, 0.3)]
+        assert got == list(range(1, 11))
+    with pytest.raises(TransportConfigError, match="queue_frames"):
+        open_transport(sa, run, frozenset({Channel.MEAS}), queue_frames=-1)
+
+
+def test_unknown_wait_mode_is_refused(sockdir):
+    with pytest.raises(TransportConfigError, match="wait"):
+        open_transport(_pair("inproc", sockdir)[0], _run_id(), ALL, "poll")
 
 
 @pytest.mark.parametrize("kind", BACKENDS)

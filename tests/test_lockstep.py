@@ -54,6 +54,24 @@ def test_plant_and_controller_saw_the_same_actuations(lockstep_runs):
         assert np.array_equal(o.plant["x"], o.controller["x"]), (case, tr)
 
 
+@pytest.mark.parametrize("transport", ("zenoh", "can"))
+def test_a_blocking_plant_gives_the_same_numbers_as_a_spinning_one(lockstep_runs, transport):
+    """``run.lockstep_wait`` changes how the plant waits, never what it computes: the session's
+    runs used "auto" (a spinning plant on a host with 2 CPUs), this one blocks."""
+    import os
+
+    from dstr.config import lockstep_wait
+
+    cfg0, spun = lockstep_runs["seed_4s", transport]
+    assert lockstep_wait(cfg0) == ("spin" if len(os.sched_getaffinity(0)) >= 2 else "block")
+    cfg = with_overrides(cfg0, lockstep_wait="block")
+    assert lockstep_wait(cfg) == "block"
+    o = run(cfg, record=False)
+    assert o.status == "complete", (o.status, o.messages)
+    for name in ("x", "u", "xm", "theta", "r"):
+        assert np.array_equal(getattr(o, name), getattr(spun, name)), name
+
+
 @pytest.mark.parametrize("transport", ("zenoh", "can", "inproc"))
 def test_concurrent_runs_do_not_hear_each_other(seed_cfg, transport):
     """Two runs at once on one host, different h: each equals its own in-process result."""

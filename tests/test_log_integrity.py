@@ -97,6 +97,34 @@ def test_a_slow_disk_leaves_the_loop_unchanged_and_the_log_complete(seed_cfg, tm
         assert _seqs(L, key) == [[0, 4000]], key
 
 
+def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, tmp_path, monkeypatch):
+    """Zenoh: a slow disk and a receive queue bounded at 20 frames. The recorder drops what
+    reaches the full queue rather than grow, and counts it; the run's control result is
+    unchanged, the summary says the log is incomplete, and the ranges it names are exactly the
+    frames dropped, per channel."""
+    from recording.recorder import QUEUE_FRAMES_ENV
+
+    monkeypatch.setenv(FLUSH_DELAY_ENV, "0.05")
+    monkeypatch.setenv(QUEUE_FRAMES_ENV, "20")
+    cfg = with_overrides(seed_cfg, transport="zenoh", duration=4.0)
+    log = tmp_path / "drop.mcap"
+    o = run(cfg, record=True, log=str(log))
+    assert o.status == "complete", (o.status, o.messages)
+    ref = run_single(build_system(cfg))
+    assert np.array_equal(o.theta, ref.theta) and np.array_equal(o.u, ref.u)
+    dropped = o.recorder["queue_dropped"]
+    assert o.log_complete is False and sum(dropped.values()) > 0, (o.log_missing, dropped)
+    assert "receive queue was full" in o.messages["record"], o.messages
+    L = read_log(log)
+    for key in ("meas", "act", "tele"):
+        missing = sum(b - a + 1 for a, b in o.log_missing.get(key, []))
+        assert missing == dropped.get(key, 0), (key, missing, dropped)
+        held = sum(b - a + 1 for a, b in _seqs(L, key))
+        assert held + missing == 4001, (key, held, missing)
+    p = _dstr("report", str(log), "--json", timeout=120)
+    assert p.returncode == 0, p.stderr
+
+
 @pytest.mark.parametrize("how", ["parent-is-a-file", "proc"])
 def test_an_unwritable_log_path_is_bad_input_before_anything_starts(tmp_path, how):
     if how == "parent-is-a-file":

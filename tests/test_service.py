@@ -121,24 +121,24 @@ def test_realtime_run_until_stopped(tmp_path):
 
 
 def test_a_window_bounds_the_processes_arrays(tmp_path):
-    """``run.window_samples = 2000``, more than 10,000 samples: every per-sample array of the
-    plant and the controller is 2000 rows long, the summary's figures are those of the last
-    2000 samples, and they equal the same figures computed from the log's samples."""
+    """``run.window_samples = 1000`` (the least), more than 4,000 samples: every per-sample array
+    of the plant and the controller is 1000 rows long, the summary's figures are those of the last
+    1000 samples, and they equal the same figures computed from the log's samples."""
     from dstr.launcher import run
     from recording.mcaplog import log_arrays, read_log
     from study.metrics import closed_loop_metrics
     from study.system import build_system
 
     f = tmp_path / "window.toml"
-    f.write_text("[simulation]\nduration = inf\n\n[run]\nwindow_samples = 2000\n")
+    f.write_text("[simulation]\nduration = inf\n\n[run]\nwindow_samples = 1000\n")
     cfg = with_overrides(load_config(f), transport="can")
-    assert math.isinf(cfg.simulation.duration) and cfg.run.window_samples == 2000
+    assert math.isinf(cfg.simulation.duration) and cfg.run.window_samples == 1000
     log = tmp_path / "window.mcap"
     procs: dict = {}
 
     def stopper():
         end = time.monotonic() + 120
-        while time.monotonic() < end and not (log.exists() and log.stat().st_size > 11_000 * LOG_BYTES_PER_SAMPLE):
+        while time.monotonic() < end and not (log.exists() and log.stat().st_size > 4_500 * LOG_BYTES_PER_SAMPLE):
             time.sleep(0.05)
         for role in ("plant", "controller"):  # as the launcher stops them: the plant first
             procs[role].send_signal(signal.SIGTERM)
@@ -151,15 +151,15 @@ def test_a_window_bounds_the_processes_arrays(tmp_path):
 
     o = run(cfg, log=str(log), on_spawn=on_spawn)
     assert o.status == "stopped", (o.status, o.messages)
-    assert o.steps >= 10_000, o.steps
+    assert o.steps >= 4_000, o.steps
     for side, res in (("plant", o.plant), ("controller", o.controller)):
         for name, a in res.items():
             if isinstance(a, np.ndarray) and a.ndim >= 1:
-                assert a.shape[0] <= 2000, (side, name, a.shape)
+                assert a.shape[0] <= 1000, (side, name, a.shape)
     k0, k1 = o.metrics_window
     # the samples both sides hold complete: the window, or one less when the plant stopped
     # waiting for the last actuation (its row of that sample has no u)
-    assert 1999 <= k1 - k0 + 1 <= 2000 and k1 == o.steps - 1, (o.metrics_window, o.steps)
+    assert 999 <= k1 - k0 + 1 <= 1000 and k1 == o.steps - 1, (o.metrics_window, o.steps)
     assert o.log_complete is True, o.log_missing
     a = log_arrays(read_log(log))
     assert a.n > k1
