@@ -7,10 +7,17 @@ Pure: no I/O, clock or logging.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 from scipy.linalg import expm
 
-__all__ = ["zoh", "zoh_delayed"]
+__all__ = ["zoh", "zoh_delayed", "zoh_advance", "expm_small"]
+
+#: Taylor terms of :func:`expm_small` after scaling to a 1-norm <= 1/2: the remainder is below
+#: 0.5**19 / 19! ~ 2e-23, far under one ulp.
+_TAYLOR_TERMS = 18
 
 
 def zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -78,3 +85,77 @@ def zoh_delayed(
     _, B_first = zoh(A, B, delta)
     G_old = A_rest @ B_first
     return Phi, G_old, G_new
+
+
+@njit(cache=True)
+def _matmul(P, Q, out):
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += P[i, k] * Q[k, j]
+            out[i, j] = acc
+
+
+@njit(cache=True)
+def expm_small(M: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a small square matrix by scaling and squaring with a Taylor
+    polynomial, compiled (numba): for the per-event steps of the real-time plant, where SciPy's
+    ``expm`` costs ~100 µs of interpreter time per call. Agrees with :func:`scipy.linalg.expm`
+    to a few ulps on the plants of dstr (``tests/test_zoh.py``).
+
+    Parameters
+    ----------
+    M : (n, n) ndarray of float64
+
+    Returns
+    -------
+    (n, n) ndarray
+        ``expm(M)``.
+    """
+    n = M.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(M[i, j])
+        norm = max(norm, col)
+    s = 0
+    if norm > 0.5:
+        s = int(math.ceil(math.log2(norm / 0.5)))
+    scale = 0.5 ** s
+    X = M * scale
+    E = np.eye(n)
+    term = np.eye(n)
+    tmp = np.empty((n, n))
+    for k in range(1, _TAYLOR_TERMS + 1):
+        _matmul(term, X, tmp)
+        for i in range(n):
+            for j in range(n):
+                term[i, j] = tmp[i, j] / k
+                E[i, j] += term[i, j]
+    for _ in range(s):
+        _matmul(E, E, tmp)
+        E[:, :] = tmp
+    return E
+
+
+@njit(cache=True)
+def zoh_advance(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: float, dt: float) -> np.ndarray:
+    """``x(dt)`` of ``xdot = A x + B u`` from ``x(0) = x`` with ``u`` held, exactly (the
+    augmented exponential of :func:`zoh`, by :func:`expm_small`); ``dt`` [s] >= 0, ``B`` (n,)."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = A[i, j] * dt
+        M[i, n] = B[i] * dt
+    E = expm_small(M)
+    out = np.empty(n)
+    for i in range(n):
+        acc = E[i, n] * u
+        for j in range(n):
+            acc += E[i, j] * x[j]
+        out[i] = acc
+    return out

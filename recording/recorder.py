@@ -148,7 +148,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             # Lower this thread only, after the transport's own threads have started: they
             # stay at the loop's priority and keep taking frames off the bus into memory
             # while this thread (formatting and writing, the costly part) waits for a CPU.
-            _lower_priority()
+            if not (cfg.run.mode == "realtime" and cfg.run.isolate_cpu):
+                _lower_priority()
             if out:
                 Path(str(out) + ".ready").write_text("ready")
             t_start = time.monotonic()
@@ -356,6 +357,10 @@ SERVICE_OUTCOME_WAIT_S = 10.0
 #: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
 #: (a nice 10 process weighs ~1/9 of a nice 0 one in CFS); the recorder catches up from its
 #: receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop waits on the bus.
+#: Not in real time with ``run.isolate_cpu``: there the loop has a CPU of its own, and the
+#: recorder shares the others with the plant as an equal. At nice 10 it got too little of them to
+#: keep up with 3,000 frames/s (2,622 written per second over Zenoh in `bench/soak.py`, a backlog
+#: growing ~130 KiB/s); at nice 0 it wrote 2,954/s with no more overruns (198 against 320).
 RECORDER_NICE = 10
 
 
