@@ -233,10 +233,10 @@ class RunConfig:
     retransmit_s: float = 0.05
     timeout_periods: int = 200
     loss_action: str = "hold"
-    #: how the plant simulator waits for actuation k in lockstep: "spin" busy-polls (one CPU
-    #: at 100 %, no wake-up), "block" sleeps in the transport; "auto" spins when the process
-    #: may use at least 2 CPUs. The controller and the recorder always block.
-    lockstep_wait: str = "auto"
+    #: how the plant simulator waits for actuation k in lockstep: "block" sleeps in the
+    #: transport; "spin" busy-polls (one CPU at 100 %, no wake-up); "auto" spins when the
+    #: process may use at least 2 CPUs. The controller and the recorder always block.
+    lockstep_wait: str = "block"
     late_fraction: float = 0.1
     cpu_affinity: tuple[int, ...] = ()
     sched_fifo: bool = False

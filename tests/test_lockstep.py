@@ -55,21 +55,21 @@ def test_plant_and_controller_saw_the_same_actuations(lockstep_runs):
 
 
 @pytest.mark.parametrize("transport", ("zenoh", "can"))
-def test_a_blocking_plant_gives_the_same_numbers_as_a_spinning_one(lockstep_runs, transport):
+def test_a_spinning_plant_gives_the_same_numbers_as_a_blocking_one(lockstep_runs, transport):
     """``run.lockstep_wait`` changes how the plant waits, never what it computes: the session's
-    runs used "auto" (a spinning plant on a host with 2 CPUs), this one blocks."""
+    runs used the default ("block"), this one spins ("auto" is "spin" on a host with 2 CPUs)."""
     import os
 
     from dstr.config import lockstep_wait
 
-    cfg0, spun = lockstep_runs["seed_4s", transport]
-    assert lockstep_wait(cfg0) == ("spin" if len(os.sched_getaffinity(0)) >= 2 else "block")
-    cfg = with_overrides(cfg0, lockstep_wait="block")
-    assert lockstep_wait(cfg) == "block"
-    o = run(cfg, record=False)
+    cfg0, blocked = lockstep_runs["seed_4s", transport]
+    assert lockstep_wait(cfg0) == "block"
+    cfg = with_overrides(cfg0, lockstep_wait="auto")
+    assert lockstep_wait(cfg) == ("spin" if len(os.sched_getaffinity(0)) >= 2 else "block")
+    o = run(with_overrides(cfg0, lockstep_wait="spin"), record=False)
     assert o.status == "complete", (o.status, o.messages)
     for name in ("x", "u", "xm", "theta", "r"):
-        assert np.array_equal(getattr(o, name), getattr(spun, name)), name
+        assert np.array_equal(getattr(o, name), getattr(blocked, name)), name
 
 
 @pytest.mark.parametrize("transport", ("zenoh", "can", "inproc"))
