@@ -176,7 +176,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
                     # seen) give the launcher a moment to hand over the run's outcome (it writes it
                     # when the loop processes have exited)
-                    outcome_until = now + (SERVICE_OUTCOME_WAIT_S if service else 3.0)
+                    # (a finite run too: a busy CPU can keep the launcher from handing it over for
+                    # seconds after the loop's END, and a log without it lacks dstr.outcome)
+                    outcome_until = now + SERVICE_OUTCOME_WAIT_S
                     if service:
                         keep_until = now + STOP_GRACE_S
                 if draining and expected is None and outcome_file is not None and outcome_file.exists():
@@ -349,8 +351,9 @@ DRAIN_MAX_S = 600.0
 #: reaches the loop, which takes a moment to stop; what it sent in that moment belongs in the
 #: log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
 STOP_GRACE_S = 3.0
-#: A run until stopped: how long [s] a stopped recorder waits for the launcher's account of the
-#: frames the loop sent (it writes it once plant and controller have exited, the plant first).
+#: How long [s] a stopped recorder waits for the launcher's account of the frames the loop sent
+#: (it writes it once plant and controller have exited, the plant first): a run until stopped,
+#: and a finite run whose END the recorder has seen (a Ctrl-C to the process group).
 SERVICE_OUTCOME_WAIT_S = 10.0
 
 #: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
