@@ -276,11 +276,13 @@ def test_launcher_keeps_off_the_loop_cpu_while_supervising(seed_cfg):
 
 
 class _SlowPollBus:
-    """A stand-in transport: a fresh measurement at every poll, and every 50th poll busy for
-    2.5 ms (a cycle that runs long)."""
+    """A stand-in transport: a fresh measurement at every poll, every 50th poll busy for 2.5 ms
+    (a cycle that runs long), and a stop request at poll ``stop_after``: a count of polls, not of
+    cycles, so that a busy CPU (which skips cycles) cannot shorten the test's slow-cycle count."""
 
-    def __init__(self, tag: int) -> None:
-        self.tag, self.polls, self.sent = tag, 0, 0
+    def __init__(self, tag: int, stop_after: int = 500) -> None:
+        self.tag, self.polls, self.sent, self.stop_after = tag, 0, 0, stop_after
+        self.ctrl = None
 
     def poll_latest_into(self, channel, buf) -> int:
         from bus.codec import pack_measurement_into
@@ -289,6 +291,8 @@ class _SlowPollBus:
         if channel is not Channel.MEAS:
             return 0
         self.polls += 1
+        if self.polls == self.stop_after:
+            self.ctrl.request_stop()
         if self.polls % 50 == 0:
             end = time.monotonic() + 2.5e-3
             while time.monotonic() < end:
@@ -306,13 +310,14 @@ def test_overruns_of_a_long_cycle_are_the_loops_own_and_its_time_is_logged(seed_
     the long cycle's own row carries its cycle time, though the rows after it were skipped."""
     from controller.realtime import RealtimeController
 
-    bus = _SlowPollBus(tag=9)
-    ctrl = RealtimeController(seed_sys.controller(), seed_sys.command, bus, run_tag=9, n_cycles=600,
+    bus = _SlowPollBus(tag=9, stop_after=525)  # ten slow polls, each with whole cycles after it
+    ctrl = RealtimeController(seed_sys.controller(), seed_sys.command, bus, run_tag=9, n_cycles=10 ** 6,
                               timeout_periods=10 ** 6, spin_s=1e-3, align_phase=False)
+    bus.ctrl = ctrl
     res = ctrl.run()
-    assert res.status == "complete", res.message
+    assert res.status in ("interrupted", "stopped"), res.message
     slow = bus.polls // 50
-    assert slow >= 8, bus.polls
+    assert slow == 10, bus.polls
     own = res.overruns - res.overruns_waiting
     assert own >= slow, (res.overruns, res.overruns_waiting, slow)
     assert res.skipped >= slow, (res.skipped, slow)  # 1.5 ms late: one period skipped, the next 0.5 ms late
