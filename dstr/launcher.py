@@ -108,6 +108,11 @@ class RunOutcome:
     metrics_window: list | None = None
     stopped_by: str | None = None
 
+    @property
+    def loop_s(self) -> float:
+        """Wall time of the loop [s]: ``steps`` at ``steps_per_s`` (0 when nothing ran)."""
+        return self.steps / self.steps_per_s if self.steps_per_s > 0 else 0.0
+
 
 class RunInterrupted(KeyboardInterrupt):
     """:func:`run` was interrupted; every child was stopped and the log finalised first.

@@ -49,7 +49,7 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
         "steps": o.steps,
         "steps_per_s": round(o.steps_per_s, 1),
         "wall_s": round(o.wall_s, 3),
-        "loop_s": round(o.steps / o.steps_per_s, 3) if o.steps_per_s > 0 else 0.0,
+        "loop_s": round(o.loop_s, 3),
         "exits": o.exits,
         "first_failure": o.first_failure,
         "messages": o.messages,
@@ -83,8 +83,7 @@ def summary_text(o: RunOutcome, sys_) -> str:
             "Tail RMS of e1 (final quarter): " + ("n/a" if m.tail_rms_e1 is None else f"{m.tail_rms_e1:.9f}"),
             "Max sampled increase of V: " + ("n/a" if m.max_dV is None else f"{m.max_dV:.6e}"),
         ]
-    loop_s = o.steps / o.steps_per_s if o.steps_per_s > 0 else 0.0
-    lines.append(f"Steps: {o.steps} in {loop_s:.2f} s of loop ({o.steps_per_s:,.0f} lockstep steps/s); "
+    lines.append(f"Steps: {o.steps} in {o.loop_s:.2f} s of loop ({o.steps_per_s:,.0f} lockstep steps/s); "
                  f"whole run {o.wall_s:.2f} s wall, with start-up and the log's close")
     if o.counters:
         lines.append("Frames rejected/ignored, by kind (none reached the controller state or the plant input):")

@@ -136,8 +136,6 @@ class RealtimePlant:
         self._end = bytearray(END_STRUCT.size)
         self._stop = False
         self.Phi_h, self.G_h = zoh(self.A, self.B, self.h)
-        self._A = np.ascontiguousarray(self.A, dtype=np.float64)
-        self._B = np.ascontiguousarray(np.asarray(self.B, dtype=np.float64).reshape(-1))
 
     def request_stop(self) -> None:
         self._stop = True
@@ -149,7 +147,7 @@ class RealtimePlant:
             return self.Phi_h @ x + self.G_h * u
         # arbitrary dt (an actuation's arrival): the compiled exponential; SciPy's expm per event
         # cost ~100 µs of interpreter time, twice a period, and starved the plant's CPU at 1 kHz
-        return zoh_advance(self._A, self._B, x, float(u), float(dt))
+        return zoh_advance(self.A, self.B, x, float(u), float(dt))
 
     def _send_end(self, seq: int, status: int) -> None:
         pack_end_into(self._end, 0, self.tag, seq & 0xFFFFFFFF, time.time_ns(), status)
@@ -162,7 +160,7 @@ class RealtimePlant:
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the per-event exponential before the run is
         announced ready."""
-        zoh_advance(self._A, self._B, np.zeros(len(self._B)), 0.0, 0.5 * self.h)
+        zoh_advance(self.A, self.B, np.zeros(len(self.B)), 0.0, 0.5 * self.h)
 
     def run(self) -> RealtimePlantResult:
         # A collection of the interpreter's heap (numpy, scipy, zenoh) stops this process for

@@ -27,6 +27,42 @@ def seed_sys(seed_cfg):
     return build_system(seed_cfg)
 
 
+class FeederBus:
+    """A stand-in transport for the real-time loop (no bus, no peer): a fresh measurement at
+    every poll of MEAS, and a stop request to ``ctrl`` at poll ``stop_after``, a count of polls,
+    not of cycles, so that a busy CPU that skips cycles cannot shorten a test. Subclasses shape a
+    poll with :meth:`before_pack` and :meth:`after_pack`, and record sends with :meth:`send`."""
+
+    def __init__(self, tag: int, stop_after: int) -> None:
+        self.tag, self.polls, self.stop_after = tag, 0, stop_after
+        self.ctrl = None
+
+    def before_pack(self) -> None:
+        """Called at each poll of MEAS before the measurement is packed."""
+
+    def after_pack(self, buf) -> None:
+        """Called at each poll of MEAS with the packed measurement."""
+
+    def poll_latest_into(self, channel, buf) -> int:
+        import time
+
+        from bus.codec import pack_measurement_into
+        from bus.transport import Channel
+
+        if channel is not Channel.MEAS:
+            return 0
+        self.polls += 1
+        if self.polls == self.stop_after:
+            self.ctrl.request_stop()
+        self.before_pack()
+        pack_measurement_into(buf, 0, self.tag, self.polls, time.time_ns(), self.polls * 1e-3, 0.1, 0.0, 0.0)
+        self.after_pack(buf)
+        return 48
+
+    def send(self, channel, buf) -> None:
+        """Actuation and telemetry of the loop; dropped unless a subclass keeps them."""
+
+
 def run_all_at_once(cfgs, timeout: float = 120.0) -> dict:
     """``dstr.launcher.run`` of every config at the same time (one thread each, no recorder);
     returns {index: RunOutcome} for the runs that finished within ``timeout`` seconds."""

@@ -20,7 +20,7 @@ from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
 from recording.mcaplog import read_log
 from study.realtime_summary import realtime_summary
-from tests.conftest import ROOT
+from tests.conftest import ROOT, FeederBus
 
 FIELDS = ("overruns", "wake_late_p50_s", "wake_late_p99_s", "wake_late_max_s", "latency_p50_s", "latency_p99_s",
           "step_time_p50_s")
@@ -275,30 +275,19 @@ def test_launcher_keeps_off_the_loop_cpu_while_supervising(seed_cfg):
         assert os.sched_getaffinity(0) == before
 
 
-class _SlowPollBus:
-    """A stand-in transport: a fresh measurement at every poll, every 50th poll busy for 2.5 ms
-    (a cycle that runs long), and a stop request at poll ``stop_after``: a count of polls, not of
-    cycles, so that a busy CPU (which skips cycles) cannot shorten the test's slow-cycle count."""
+class _SlowPollBus(FeederBus):
+    """A fresh measurement at every poll, every 50th poll busy for 2.5 ms (a cycle that runs
+    long), and a stop request at poll ``stop_after``."""
 
     def __init__(self, tag: int, stop_after: int = 500) -> None:
-        self.tag, self.polls, self.sent, self.stop_after = tag, 0, 0, stop_after
-        self.ctrl = None
+        super().__init__(tag, stop_after)
+        self.sent = 0
 
-    def poll_latest_into(self, channel, buf) -> int:
-        from bus.codec import pack_measurement_into
-        from bus.transport import Channel
-
-        if channel is not Channel.MEAS:
-            return 0
-        self.polls += 1
-        if self.polls == self.stop_after:
-            self.ctrl.request_stop()
+    def before_pack(self) -> None:
         if self.polls % 50 == 0:
             end = time.monotonic() + 2.5e-3
             while time.monotonic() < end:
                 pass
-        pack_measurement_into(buf, 0, self.tag, self.polls, time.time_ns(), self.polls * 1e-3, 0.1, 0.0, 0.0)
-        return 48
 
     def send(self, channel, buf) -> None:
         self.sent += 1

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from dstr.config import MAX_SAMPLES, ConfigError, load_config, with_overrides
+from tests.conftest import FeederBus
 
 #: Bytes of log per lockstep sample (measurement, actuation, telemetry; measured: ~650).
 LOG_BYTES_PER_SAMPLE = 650
@@ -174,29 +175,17 @@ def test_a_window_bounds_the_processes_arrays(tmp_path):
         (m.theta_final, m.tail_rms_e1, m.max_dV)
 
 
-class _FlakyBus:
-    """A stand-in transport for the real-time loop: a fresh measurement at every poll, a bad
-    frame at every 97th (that cycle does not step), and a stop request after ``stop_after``
-    polls; it keeps the seq and u of every actuation sent."""
+class _FlakyBus(FeederBus):
+    """A fresh measurement at every poll, a bad frame at every 97th (that cycle does not step),
+    and a stop request after ``stop_after`` polls; it keeps the seq and u of every actuation sent."""
 
     def __init__(self, tag: int, stop_after: int) -> None:
-        self.tag, self.polls, self.stop_after = tag, 0, stop_after
+        super().__init__(tag, stop_after)
         self.acts: list = []
-        self.ctrl = None
 
-    def poll_latest_into(self, channel, buf) -> int:
-        from bus.codec import pack_measurement_into
-        from bus.transport import Channel
-
-        if channel is not Channel.MEAS:
-            return 0
-        self.polls += 1
-        if self.polls == self.stop_after:
-            self.ctrl.request_stop()
-        pack_measurement_into(buf, 0, self.tag, self.polls, time.time_ns(), self.polls * 1e-3, 0.1, 0.0, 0.0)
+    def after_pack(self, buf) -> None:
         if self.polls % 97 == 0:
             buf[0] = 9  # not a measurement: a bad frame
-        return 48
 
     def send(self, channel, buf) -> None:
         from bus.transport import Channel
