@@ -18,7 +18,7 @@ metadata record ``dstr.outcome`` so that `dstr report` can show it.
 A run until stopped (``simulation.duration = inf``) has no N: no seq is out of
 the run. A stop signal that reaches the recorder with the loop (a signal to the
 process group) still records what the loop sends while it stops
-(:data:`STOP_GRACE_S`), and waits up to :data:`SERVICE_OUTCOME_WAIT_S` for the
+(:data:`STOP_GRACE_S`, by send time), and waits up to :data:`SERVICE_OUTCOME_WAIT_S` for the
 launcher's account of what was sent, so that such a stop leaves a complete log.
 Its real-time channels (``/dstr/timing``, ``/dstr/applied``) come from the
 processes' windows: the last ``run.window_samples`` cycles and actuations,
@@ -161,7 +161,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             drain_cap = 0.0
             close_at = float("inf")
             stop_ns = 0
-            keep_until = 0.0  # a run until stopped: frames sent after the stop are recorded until then
+            keep_ns = 0  # frames sent up to this [ns, the senders' clock] are the loop's, and recorded
             while True:
                 now = time.monotonic()
                 if stop["flag"] and not draining:
@@ -179,8 +179,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     # (a finite run too: a busy CPU can keep the launcher from handing it over for
                     # seconds after the loop's END, and a log without it lacks dstr.outcome)
                     outcome_until = now + SERVICE_OUTCOME_WAIT_S
-                    if service:
-                        keep_until = now + STOP_GRACE_S
+                    # by the frame's send time, not by when it comes in: a recorder that fell
+                    # behind reads the loop's last frames long after the stop
+                    keep_ns = stop_ns + int(STOP_GRACE_S * 1e9)
                 if draining and expected is None and outcome_file is not None and outcome_file.exists():
                     expected = _expected(outcome_file)
                 if draining and now >= close_at:
@@ -219,8 +220,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                             reject(rx, "wrong_channel")
                         elif max_seq is not None and not isinstance(msg, End) and msg.seq > max_seq:
                             reject(rx, "out_of_order")
-                        elif draining and msg.send_ns > stop_ns and not isinstance(msg, End) and \
-                                not last_rx < keep_until:
+                        elif draining and msg.send_ns > keep_ns and not isinstance(msg, End):
                             # sent after the stop: the backlog is taken. Not recorded; close soon,
                             # but take the ENDs a Ctrl-C to the whole group makes the loop send
                             close_at = min(close_at, last_rx + DRAIN_QUIET_S)
@@ -237,6 +237,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     last_flush = time.monotonic()
             if on_loop_end is not None:
                 on_loop_end()  # the loop has ended; a late signal must not kill the finalising
+            # finalising writes a few records and a small result: should it ever hang, say where
+            # before the launcher's stall limit (dstr.launcher.RECORDER_STALL_S) kills us
+            faulthandler.dump_traceback_later(FINALISE_TRACE_S, exit=False)
             if expected is None and outcome_file is not None and outcome_file.exists():
                 expected = _expected(outcome_file)
             completeness = _completeness(got, expected)
@@ -346,11 +349,14 @@ DRAIN_QUIET_S = 0.5
 #: launcher waits as long as the recorder makes progress.
 DRAIN_MAX_S = 600.0
 
-#: A run until stopped: frames the loop sends within this long [s] after the recorder's own stop
-#: signal are still recorded. A signal to the whole process group reaches the recorder as it
-#: reaches the loop, which takes a moment to stop; what it sent in that moment belongs in the
-#: log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
+#: Frames the loop sends within this long [s] after the recorder's own stop signal (by their
+#: send time) are still recorded. A signal to the whole process group reaches the recorder as
+#: it reaches the loop, which takes a moment to stop; what it sent in that moment belongs in
+#: the log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
 STOP_GRACE_S = 3.0
+#: A recorder still finalising this long [s] after its loop ended writes every thread's stack
+#: to stderr (the launcher's report shows it): less than the launcher's stall limit.
+FINALISE_TRACE_S = 20.0
 #: How long [s] a stopped recorder waits for the launcher's account of the frames the loop sent
 #: (it writes it once plant and controller have exited, the plant first): a run until stopped,
 #: and a finite run whose END the recorder has seen (a Ctrl-C to the process group).
