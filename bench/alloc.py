@@ -184,9 +184,20 @@ def _probe_loop(cycles: int, h: float = 0.004) -> dict:
         th = threading.Thread(target=feeder, daemon=True)
         th.start()
         count = _thread_mallocs()
-        m0 = count() if count else 0
+        m0 = [count() if count else 0]
+        if count:
+            # count from the loop's entry: the start-up before it (warm-up, waiting for the first
+            # frame) allocates a number of times that varies with the load, not with the cycles
+            loop = ctrl._loop
+
+            def counted(*a, _loop=loop):
+                m0[0] = count()
+                return _loop(*a)
+
+            ctrl._loop = counted
         res = ctrl.run()  # the loop runs in this thread
         m1 = count() if count else 0
+        m0 = m0[0]
         stop[0] = True
         th.join(timeout=5)
     return {"steps": res.cycles, "status": res.status, "overruns": res.overruns, "gc": res.gc_collections,

@@ -212,16 +212,15 @@ def test_realtime_plant_loss_detected_within_periods(seed_cfg, tmp_path):
 def test_the_loop_thread_allocates_nothing_per_step():
     """bench/alloc.py with the native counter: the controller loop's thread makes no heap
     allocation per step (DHAT in the bench is the proof; this counts the same at native speed)."""
-    # 12,000 extra steps: the two runs' start-up differs by up to a few thousand mallocs when the
-    # CPU is busy (2,614 seen), which must read as well below one allocation per step
+    # counted from the loop's entry (start-up excluded); the loop's only heap use is the record of
+    # a skipped cycle, a few mallocs per gap, rare even on a busy CPU
     p = subprocess.run([sys.executable, "bench/alloc.py", "--counter", "native", "--json", "--n2", "12500"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     out = json.loads(p.stdout)
     assert out["status"] == ["complete", "complete"], out
     assert out["steps_n2"] - out["steps_n1"] >= 10000, out
-    # One allocation per step reads as >= 1. The two runs' start-up differs by a few hundred to a
-    # few thousand mallocs out of ~420,000; over >= 10,000 extra steps that is < 0.3.
+    # One allocation per step reads as >= 1; the gap records read 0.01-0.3 here.
     assert out["allocs_per_step"] is not None and abs(out["allocs_per_step"]) < 0.5, out
 
 
