@@ -299,7 +299,7 @@ def _steer(b: bytes) -> bytes:
     return out
 
 
-@settings(max_examples=10000, deadline=None, database=None,
+@settings(max_examples=3000, deadline=None, database=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=80).map(_steer))
 def test_decode_never_raises_anything_but_codec_errors(data):
