@@ -2,8 +2,9 @@
 
 The launcher validates the config (exit 2 before anything starts), picks a
 fresh run id and per-run endpoints, starts `dstr record` (unless disabled),
-`dstr controller` and `dstr plant` with :mod:`subprocess` (never fork: a
-process may hold a Zenoh session), waits for them with timeouts, stops the
+`dstr controller` and `dstr plant` (forked by :mod:`dstr.zygote`, a process
+that has loaded their kernels and holds no Zenoh session, never by the
+launcher, which may), waits for them with timeouts, stops the
 survivor when one side fails, reports each exit status and prints the run's
 summary. ``transport = "inproc"`` runs both services as threads of this
 process instead.
@@ -47,6 +48,7 @@ from dstr.config import Config, ConfigError, config_to_dict, load_config, with_o
 from dstr.endpoints import dump_plan, plan_endpoints
 from dstr.processes import OffLoopCpu
 from dstr.summary import outcome_json, realtime_report, summary_text
+from dstr.zygote import Child, ZygoteError, shared_zygote
 from recording.results import load_result
 from study.system import build_system, until_stopped, window_samples
 
@@ -220,8 +222,8 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
 
 
 def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path, log: str | None) -> list[str]:
-    cmd = [sys.executable, "-m", "dstr", role, "--config", str(cfg_path), "--run-id", run_id,
-           "--endpoints", plan_json, "--out", str(out)]
+    """The ``dstr`` arguments of a role's process (``dstr plant|controller|record ...``)."""
+    cmd = [role, "--config", str(cfg_path), "--run-id", run_id, "--endpoints", plan_json, "--out", str(out)]
     if log is not None:
         cmd += ["--log", log]
     return cmd
@@ -238,7 +240,7 @@ def _wait_file(path: Path, proc: subprocess.Popen, timeout: float) -> bool:
     return False
 
 
-def _stop(proc: subprocess.Popen, grace: float) -> int:
+def _stop(proc: Child, grace: float) -> int:
     """SIGTERM, then SIGKILL after ``grace`` seconds; returns the exit status."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -342,7 +344,7 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         return _outcome(sys_, run_id, kind, plant, ctrl, None, exits, msgs, None, time.perf_counter() - t0,
                         stopped_by=stopped.get("signal"))
     run_dir = Path(tempfile.mkdtemp(prefix="dstr-", dir="/tmp"))
-    procs: dict[str, subprocess.Popen] = {}
+    procs: dict[str, Child] = {}
     files = {}
     log_path = None
     try:
@@ -355,15 +357,15 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         if record:
             log_path = check_log_path(log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap"))
         order = (["record"] if record else []) + ["controller", "plant"]
+        zyg = shared_zygote(cfg.run.startup_timeout_s, cfg.run.mode)
         for role in order:
             out = run_dir / f"{role}.npz"
             err = open(run_dir / f"{role}.err", "w")
             files[role] = err
             with _signals_deferred():
-                procs[role] = subprocess.Popen(
+                procs[role] = zyg.spawn(
                     _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
-                    stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL,
-                )
+                    err.name, name=f"dstr {role}")
             if on_spawn is not None:
                 on_spawn(role, procs[role])
             if role in ("record", "controller") and not _wait_file(Path(str(out) + ".ready"), procs[role],
@@ -490,7 +492,7 @@ RECORDER_STALL_S = 30.0
 RECORDER_MAX_S = 1800.0
 
 
-def _finalise_recorder(rec: subprocess.Popen, result: Path | None = None, stall_s: float = RECORDER_STALL_S,
+def _finalise_recorder(rec: Child, result: Path | None = None, stall_s: float = RECORDER_STALL_S,
                        max_s: float = RECORDER_MAX_S) -> int:
     """SIGINT the recorder and wait for it while it makes progress on its backlog.
 
@@ -631,7 +633,7 @@ def _end_of_loop(procs: dict, exits: dict, on_loop_done) -> dict:
     return exits
 
 
-def _record_result(rec: subprocess.Popen) -> Path | None:
+def _record_result(rec: Child) -> Path | None:
     """The recorder's ``--out`` path, from its command line."""
     args = rec.args if isinstance(rec.args, list) else []
     return Path(args[args.index("--out") + 1]) if "--out" in args else None
@@ -764,6 +766,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:  # before any child started, or an in-process (inproc) run
         print(f"dstr run: interrupted by {exc or 'SIGINT'}; stopped", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except ZygoteError as exc:  # nothing ran: the processes could not be started
+        print(f"dstr run: cannot start the run's processes: {exc}", file=sys.stderr)
+        return EXIT_FAIL
     out = outcome_json(o, sys_)
     if cfg.run.mode == "realtime":
         human = realtime_report(cfg, o, out)

@@ -22,7 +22,7 @@ from dstr.config import config_to_dict, load_config, load_written_config, lockst
 from dstr.endpoints import load_plan
 from recording.results import save_result
 
-__all__ = ["cmd_process", "exit_code_for", "subscriptions",
+__all__ = ["cmd_process", "exit_code_for", "subscriptions", "warm_kernels",
            "ignore_stop_signals", "loop_cpus", "OffLoopCpu"]
 
 
@@ -268,6 +268,25 @@ def subscriptions(role: str, mode: str = "lockstep") -> frozenset:
     if role == "plant" and mode == "lockstep":
         return frozenset({Channel.ACT, Channel.END})
     return SUBSCRIPTIONS[role]
+
+
+class _NoBus:
+    """A transport that is never used: the services' constructors only keep it."""
+
+
+def warm_kernels(modes: tuple[str, ...] = ("lockstep", "realtime")) -> None:
+    """Import and compile (or load from numba's cache) every kernel of every service of each run
+    mode in ``modes``, on the shipped default config: the zygote (``dstr.zygote``) does this,
+    and its children find the kernels loaded. Each service's own ``warm_up`` still runs before
+    it is announced ready; with the kernels loaded it costs microseconds."""
+    import recording.recorder  # noqa: F401  (the recorder's imports: no SciPy, no numba)
+    from dstr.config import load_config, with_overrides
+
+    base = load_config("default")
+    for mode in modes:
+        cfg = with_overrides(base, mode=mode)
+        for make in (make_plant_service, make_controller_service):
+            make(cfg, _NoBus(), "20000101T000000Z-00000000").warm_up()
 
 
 def _die_with_parent() -> None:

@@ -92,6 +92,7 @@ def cli(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(subprocess, "Popen", _must_not_start)
     monkeypatch.setattr(tempfile, "mkdtemp", _must_not_start)
     monkeypatch.setattr(dstr.launcher, "run", _must_not_start)
+    monkeypatch.setattr(dstr.launcher, "shared_zygote", _must_not_start)  # the run's processes fork from it
     monkeypatch.setattr(dstr.cmd_continuous, "simulate_continuous", _must_not_start)
     monkeypatch.setattr(dstr.cmd_sweep, "run_sweep", _must_not_start)
     monkeypatch.setattr(dstr.cmd_sweep, "build_system", _must_not_start)

@@ -206,8 +206,11 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
                          text=True, start_new_session=True)
     try:
         _wait_for_log(log, 40_000)
-        kids = _children_of(p.pid)
+        zygotes = _children_of(p.pid)
+        assert len(zygotes) == 1, zygotes  # the launcher's children fork from one zygote
+        kids = _children_of(zygotes[0])
         assert len(kids) == 3, kids  # record, controller, plant
+        kids += zygotes
         t0 = time.monotonic()
         if target == "group":
             os.killpg(p.pid, getattr(signal, sig))
@@ -229,7 +232,7 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
     end = time.monotonic() + 5
     while any(_alive(k) for k in kids) and time.monotonic() < end:
         time.sleep(0.05)
-    assert not [k for k in kids if _alive(k)], "a child survived the launcher"
+    assert not [k for k in kids if _alive(k)], "a child (or the zygote) survived the launcher"
     with open(log, "rb") as f:
         assert make_reader(f).get_summary() is not None, "log not finalised"
     L = read_log(log)
@@ -642,6 +645,7 @@ def test_dstr_run_rejects_bad_config_before_any_process(tmp_path, monkeypatch, c
     monkeypatch.chdir(tmp_path)  # the default run.log_dir "logs" would land here
     monkeypatch.setattr(subprocess, "Popen", _no_process_may_start)
     monkeypatch.setattr(tempfile, "mkdtemp", _no_process_may_start)
+    monkeypatch.setattr("dstr.launcher.shared_zygote", _no_process_may_start)  # the run's processes fork from it
     rc = main(["run", "--config", str(f), *args])
     err = capsys.readouterr().err
     assert rc == 2, err
@@ -653,6 +657,7 @@ def test_dstr_run_missing_config_file(monkeypatch, capsys, tmp_path):
     from dstr.cli import main
 
     monkeypatch.setattr(subprocess, "Popen", _no_process_may_start)
+    monkeypatch.setattr("dstr.launcher.shared_zygote", _no_process_may_start)
     assert main(["run", "--config", str(tmp_path / "nope.toml")]) == 2
     assert "config file not found" in capsys.readouterr().err
 

@@ -22,6 +22,12 @@ import pytest
 from tests.conftest import ROOT
 
 
+def _pip_version() -> tuple[int, ...]:
+    from importlib.metadata import version
+
+    return tuple(int(p) for p in version("pip").split(".")[:2] if p.isdigit())
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("install")
@@ -29,13 +35,17 @@ def installed(tmp_path_factory):
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
                     "-w", str(wheels), str(ROOT)], check=True, capture_output=True, timeout=300)
     env_dir = tmp / "venv"
-    venv.EnvBuilder(with_pip=True).create(env_dir)
+    # this environment's pip installs into the new venv (pip >= 22.3: --python), which then
+    # needs no pip of its own (ensurepip takes seconds)
+    own_pip = _pip_version() < (22, 3)
+    venv.EnvBuilder(with_pip=own_pip).create(env_dir)
     py = env_dir / "bin" / "python"
     site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                           check=True, capture_output=True, text=True).stdout.strip()
     Path(site, "dstr-test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     whl = next(wheels.glob("dstr-*.whl"))
-    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(whl)],
+    pip = [str(py), "-m", "pip"] if own_pip else [sys.executable, "-m", "pip", "--python", str(py)]
+    subprocess.run([*pip, "install", "-q", "--no-deps", "--no-index", str(whl)],
                    check=True, capture_output=True, timeout=300)
     work = tmp / "elsewhere"
     work.mkdir()

@@ -1,0 +1,129 @@
+"""The zygote (`dstr.zygote`): the run's processes fork from one warm, single-threaded process
+that holds no bus session, each with the launcher's environment, directory and stderr file, and
+their exits reach the launcher as ``Popen.returncode`` would; nothing outlives a dead launcher."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from dstr.zygote import PID_REPLY_TIMEOUT_S, Zygote
+from tests.conftest import ROOT
+
+
+@pytest.fixture(scope="module")
+def zyg():
+    z = Zygote(ready_timeout=120.0)
+    yield z
+    z.close()
+
+
+def _fds(pid: int) -> list[str]:
+    out = []
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            out.append(os.readlink(f"/proc/{pid}/fd/{fd}"))
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def test_the_zygote_is_one_thread_without_sockets(zyg):
+    """A fork copies only the forking thread, so the zygote has exactly one; and it has opened no
+    bus: its descriptors are its three pipes and files, never a socket."""
+    assert len(os.listdir(f"/proc/{zyg.pid}/task")) == 1
+    assert not [f for f in _fds(zyg.pid) if f.startswith("socket:")], _fds(zyg.pid)
+
+
+def test_a_child_runs_dstr_with_the_callers_env_cwd_and_stderr(zyg, tmp_path, monkeypatch):
+    """A config with h < 0 is bad input: exit 2, its one-line message in the stderr file. The
+    config path is relative, so the child finds it only from the caller's directory. (The
+    caller's environment at the time of the request reaching the child is what
+    ``test_a_recorder_whose_queue_overflows_drops_counts_and_says_which`` relies on: its
+    ``DSTR_FAULT_*`` switch is set long after the zygote started.)"""
+    (tmp_path / "mine.toml").write_text("[simulation]\nh = -1.0\n")
+    monkeypatch.chdir(tmp_path)
+    err = tmp_path / "child.err"
+    c = zyg.spawn(["run", "--config", "mine.toml"], str(err), name="dstr test")
+    assert c.wait(timeout=60) == 2
+    assert c.returncode == 2 and c.poll() == 2
+    text = err.read_text()
+    assert "simulation.h" in text and "Traceback" not in text, text
+    assert c.args == ["dstr", "run", "--config", "mine.toml"]
+
+
+def test_wait_times_out_and_a_signal_is_reported_as_popen_does(zyg, tmp_path):
+    """A stopped child: ``wait(timeout)`` raises TimeoutExpired; SIGKILL then reads -9."""
+    c = zyg.spawn(["run", "--transport", "inproc", "--duration", "60", "--no-log"], str(tmp_path / "k.err"))
+    os.kill(c.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            c.wait(timeout=0.3)
+        assert c.poll() is None
+    finally:
+        c.kill()
+    assert c.wait(timeout=30) == -signal.SIGKILL
+
+
+def test_the_zygote_outlives_a_group_signal_and_reports_the_exits(zyg, tmp_path):
+    """SIGINT and SIGTERM to the zygote (as a Ctrl-C to the process group delivers them) are
+    ignored: it still forks, and still reports how its children ended."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        os.kill(zyg.pid, sig)
+    time.sleep(0.2)
+    assert _alive(zyg.pid)
+    c = zyg.spawn(["configs"], str(tmp_path / "c.err"))
+    assert c.wait(timeout=PID_REPLY_TIMEOUT_S) == 0
+
+
+def test_a_killed_launcher_takes_the_zygote_and_every_child_with_it(tmp_path):
+    """SIGKILL to the launcher alone: the zygote exits (PDEATHSIG), its children get SIGTERM
+    (theirs), and the recorder finalises the log as on any stop."""
+    log = tmp_path / "orphan.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "dstr", "run", "--duration", "60", "--transport", "can",
+                          "--log", str(log)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         start_new_session=True)
+    try:
+        end = time.monotonic() + 90
+        while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < end:
+            assert p.poll() is None, p.stderr.read().decode()[-2000:]
+            time.sleep(0.05)
+        zygotes = _children(p.pid)
+        assert len(zygotes) == 1, zygotes
+        kids = _children(zygotes[0])
+        assert len(kids) == 3, kids  # record, controller, plant
+        p.kill()
+        p.wait(timeout=10)
+        end = time.monotonic() + 30
+        while any(_alive(k) for k in [*zygotes, *kids]) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not [k for k in [*zygotes, *kids] if _alive(k)], "a process outlived its launcher"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stderr.close()
+    with open(log, "rb") as f:
+        assert make_reader(f).get_summary() is not None, "the recorder did not finalise the log"
