@@ -179,9 +179,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     # (a finite run too: a busy CPU can keep the launcher from handing it over for
                     # seconds after the loop's END, and a log without it lacks dstr.outcome)
                     outcome_until = now + SERVICE_OUTCOME_WAIT_S
-                    # by the frame's send time, not by when it comes in: a recorder that fell
-                    # behind reads the loop's last frames long after the stop
-                    keep_ns = stop_ns + int(STOP_GRACE_S * 1e9)
+                    # a run until stopped: by the frame's send time, not by when it comes in (a
+                    # recorder that fell behind reads the loop's last frames long after the stop)
+                    keep_ns = stop_ns + (int(STOP_GRACE_S * 1e9) if service else 0)
                 if draining and expected is None and outcome_file is not None and outcome_file.exists():
                     expected = _expected(outcome_file)
                 if draining and now >= close_at:
@@ -349,8 +349,8 @@ DRAIN_QUIET_S = 0.5
 #: launcher waits as long as the recorder makes progress.
 DRAIN_MAX_S = 600.0
 
-#: Frames the loop sends within this long [s] after the recorder's own stop signal (by their
-#: send time) are still recorded. A signal to the whole process group reaches the recorder as
+#: A run until stopped: frames the loop sends within this long [s] after the recorder's own
+#: stop signal (by their send time) are still recorded. A signal to the whole process group reaches the recorder as
 #: it reaches the loop, which takes a moment to stop; what it sent in that moment belongs in
 #: the log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
 STOP_GRACE_S = 3.0
