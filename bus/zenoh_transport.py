@@ -46,7 +46,7 @@ from bus.errors import TransportConfigError, TransportError
 from bus.settings import ZenohSettings, is_loopback_endpoint
 from bus.transport import Channel, Received, Transport, channel_index
 
-__all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr"]
+__all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr", "CLOSE_WAIT_S"]
 
 _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
 #: ``congestion_control/block/wait_before_close`` [µs]
@@ -57,6 +57,12 @@ TX_QUEUE_BATCHES = 16
 #: thread waits for room (backpressure, never a drop). Lockstep has 1-2 frames in flight.
 FIFO_FRAMES = 4096
 _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
+#: Longest wait [s] for a session to close. Zenoh's own bound is 10 s (its close builder's
+#: default, not settable from Python): a peer that is alive but not reading (a frozen recorder)
+#: keeps the close handshake from going out for that long, and every process of the run then
+#: took 10 s to exit after its loop had ended. Past this bound the session is left to the
+#: process's exit, which closes its sockets; its peers see the link go.
+CLOSE_WAIT_S = 1.5
 
 
 _CHUNK = {Channel.MEAS: "C_meas", Channel.ACT: "P_act", Channel.TELE: "O_tele", Channel.END: "CP_end"}
@@ -308,10 +314,17 @@ class ZenohTransport(Transport):
         self._fifo = None
         session, self._session = self._session, None
         if session is not None:
-            try:
-                session.close()
-            except zenoh.ZError:
-                pass
+            import threading
+
+            def close() -> None:
+                try:
+                    session.close()
+                except zenoh.ZError:  # zenoh's own timeout: nothing more to free
+                    pass
+
+            closer = threading.Thread(target=close, name="dstr-zenoh-close", daemon=True)
+            closer.start()
+            closer.join(CLOSE_WAIT_S)
 
     def _send(self, channel: Channel, data) -> None:
         try:

@@ -109,7 +109,8 @@ def lockstep_runs(seed_cfg, tmp_path_factory):
     return out
 
 
-# pytest-xdist (``-n 2 --dist loadgroup`` in pyproject.toml): tests that share an expensive
+# pytest-xdist (``-n 3 --dist loadgroup`` in pyproject.toml: three workers on two CPUs, because
+# the bus tests wait for their processes about a fifth of the time): tests that share an expensive
 # fixture built once per worker (a session's lockstep runs, a module's runs or solutions) run on
 # one worker, so that it is built once; every other test goes to whichever worker is free.
 _SHARED_FIXTURES = {

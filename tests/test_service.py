@@ -82,7 +82,7 @@ def _stop(p: subprocess.Popen, to_group: bool) -> tuple[int, dict, str]:
                          ids=["zenoh-sigterm-to-launcher", "can-sigterm-to-group"])
 def test_run_until_stopped_ends_on_sigterm(tmp_path, transport, to_group):
     p, log = _start(tmp_path, "--transport", transport)
-    _wait_for_log(p, log, 2500 * LOG_BYTES_PER_SAMPLE)
+    _wait_for_log(p, log, 1200 * LOG_BYTES_PER_SAMPLE)
     rc, out, err = _stop(p, to_group)
     assert rc == 0, (rc, out.get("status"), err[-3000:])
     assert "Traceback" not in err, err
