@@ -86,10 +86,10 @@ def replace_sim(cfg, **kw):
 
 
 TRANSPORTS = ("inproc", "zenoh", "can")
-# The seed config shortened to 4 s (4,001 samples: bit-identity is checked at every sample, so
+# The seed config shortened to 2 s (2,001 samples: bit-identity is checked at every sample, so
 # the length adds nothing but time; test_sampled.py checks the whole 40 s in process against the
-# seed's printed figures), and a fractional latency.
-CASES = {"seed_4s": dict(duration=4.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=10.0)}
+# seed's printed figures), and a fractional latency (1,001 samples).
+CASES = {"seed_2s": dict(duration=2.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.0025, duration=5.0)}
 
 
 @pytest.fixture(scope="session")

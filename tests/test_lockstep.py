@@ -62,7 +62,7 @@ def test_a_spinning_plant_gives_the_same_numbers_as_a_blocking_one(lockstep_runs
 
     from dstr.config import lockstep_wait
 
-    cfg0, blocked = lockstep_runs["seed_4s", transport]
+    cfg0, blocked = lockstep_runs["seed_2s", transport]
     assert lockstep_wait(cfg0) == "block"
     cfg = with_overrides(cfg0, lockstep_wait="auto")
     assert lockstep_wait(cfg) == ("spin" if len(os.sched_getaffinity(0)) >= 2 else "block")

@@ -56,16 +56,16 @@ def small_disk(tmp_path):
 @pytest.mark.parametrize("transport", BUS)
 def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, transport):
     log = small_disk / "run.mcap"
-    p = _dstr("run", "--transport", transport, "--duration", "4", "--log", str(log), "--json")
+    p = _dstr("run", "--transport", transport, "--duration", "2", "--log", str(log), "--json")
     assert p.returncode == EXIT_LOG_INCOMPLETE, (p.returncode, p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr[-3000:]
     out = json.loads(p.stdout)
-    assert out["status"] == "complete" and out["steps"] == 4001, out  # the control run itself completed
+    assert out["status"] == "complete" and out["steps"] == 2001, out  # the control run itself completed
     assert out["log_complete"] is False
     msg = out["messages"]["record"]
     assert msg.startswith("log disk full at sample "), msg
     k = int(msg.split("at sample ")[1].split(":")[0])
-    assert 0 < k < 4001, msg
+    assert 0 < k < 2001, msg
     # what was written stays readable, up to the last complete chunk, and the summary names
     # exactly what is not there: every frame after it, per channel; sample k is the first that
     # some channel misses
@@ -74,7 +74,7 @@ def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, t
     for key in ("meas", "act", "tele"):
         have = _seqs(L, key)
         assert have and have[0][0] == 0 and len(have) == 1, (key, have)
-        assert out["log_missing"][key] == [[have[0][1] + 1, 4000]], (key, have, out["log_missing"])
+        assert out["log_missing"][key] == [[have[0][1] + 1, 2000]], (key, have, out["log_missing"])
         firsts.append(have[0][1] + 1)
     assert k == min(firsts), (k, firsts)
     r = _dstr("report", str(log), "--json")
@@ -86,7 +86,7 @@ def test_a_slow_disk_leaves_the_loop_unchanged_and_the_log_complete(seed_cfg, tm
     """Every chunk flush sleeps 50 ms (each 50 ms of recording): the recorder falls far behind
     while the loop runs, catches up after it, and the log holds every frame the loop sent."""
     monkeypatch.setenv(FLUSH_DELAY_ENV, "0.05")
-    cfg = with_overrides(seed_cfg, transport=transport, duration=4.0)
+    cfg = with_overrides(seed_cfg, transport=transport, duration=2.0)
     o = run(cfg, record=True, log=str(tmp_path / "slow.mcap"))
     assert o.status == "complete", (o.status, o.messages)
     assert o.log_complete is True and o.log_missing == {}, (o.log_missing, o.messages)
@@ -94,7 +94,7 @@ def test_a_slow_disk_leaves_the_loop_unchanged_and_the_log_complete(seed_cfg, tm
     assert np.array_equal(o.theta, ref.theta) and np.array_equal(o.u, ref.u)
     L = read_log(tmp_path / "slow.mcap")
     for key in ("meas", "act", "tele"):
-        assert _seqs(L, key) == [[0, 4000]], key
+        assert _seqs(L, key) == [[0, 2000]], key
 
 
 def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, tmp_path, monkeypatch):
@@ -106,7 +106,7 @@ def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, 
 
     monkeypatch.setenv(FLUSH_DELAY_ENV, "0.05")
     monkeypatch.setenv(QUEUE_FRAMES_ENV, "20")
-    cfg = with_overrides(seed_cfg, transport="zenoh", duration=4.0)
+    cfg = with_overrides(seed_cfg, transport="zenoh", duration=2.0)
     log = tmp_path / "drop.mcap"
     o = run(cfg, record=True, log=str(log))
     assert o.status == "complete", (o.status, o.messages)
@@ -120,7 +120,7 @@ def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, 
         missing = sum(b - a + 1 for a, b in o.log_missing.get(key, []))
         assert missing == dropped.get(key, 0), (key, missing, dropped)
         held = sum(b - a + 1 for a, b in _seqs(L, key))
-        assert held + missing == 4001, (key, held, missing)
+        assert held + missing == 2001, (key, held, missing)
     p = _dstr("report", str(log), "--json", timeout=120)
     assert p.returncode == 0, p.stderr
 

@@ -29,7 +29,7 @@ def dstr(*args, timeout=180):
 
 @pytest.mark.parametrize("transport", BUS)
 def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transport):
-    cfg, o = lockstep_runs["seed_4s", transport]
+    cfg, o = lockstep_runs["seed_2s", transport]
     n = o.steps
     seqs: dict = {t: set() for t in TOPICS.values()}
     rejected: list = []
@@ -62,7 +62,7 @@ def test_log_holds_every_sample_read_with_the_mcap_reader(lockstep_runs, transpo
 
 @pytest.mark.parametrize("transport", BUS)
 def test_report_matches_the_run_summary(lockstep_runs, transport, tmp_path):
-    cfg, o = lockstep_runs["seed_4s", transport]
+    cfg, o = lockstep_runs["seed_2s", transport]
     p = dstr("report", o.log, "--json", "--csv", str(tmp_path / "r.csv"), "--plots", str(tmp_path / "plots"))
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
@@ -82,7 +82,7 @@ def test_report_matches_the_run_summary(lockstep_runs, transport, tmp_path):
         assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 1000, name
 
 
-@pytest.mark.parametrize("case", ("seed_4s", "h5ms_tau2.5ms"))
+@pytest.mark.parametrize("case", ("seed_2s", "h5ms_tau2.5ms"))
 @pytest.mark.parametrize("transport", BUS)
 def test_replay_is_bit_exact(lockstep_runs, transport, case):
     _, o = lockstep_runs[case, transport]
@@ -149,7 +149,7 @@ def _run_with_recorder_signal(cfg, log, sig, after_s):
 
 @pytest.mark.parametrize("sig", (signal.SIGINT, signal.SIGTERM))
 def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
-    cfg = with_overrides(seed_cfg, transport="can", duration=6.0)  # signalled ~1 s in: the loop goes on
+    cfg = with_overrides(seed_cfg, transport="can", duration=4.0)  # signalled ~0.5 s in: the loop goes on
     log = tmp_path / "int.mcap"
     o, box = _run_with_recorder_signal(cfg, log, sig, 0.3)
     assert o.exits["record"] == 0, o.exits
@@ -164,7 +164,7 @@ def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
 
 
 def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
-    cfg = with_overrides(seed_cfg, transport="can", duration=6.0)
+    cfg = with_overrides(seed_cfg, transport="can", duration=4.0)
     log = tmp_path / "kill.mcap"
     o, box = _run_with_recorder_signal(cfg, log, signal.SIGKILL, 0.3)
     assert o.exits["record"] == -signal.SIGKILL, o.exits
