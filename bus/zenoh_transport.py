@@ -61,8 +61,9 @@ _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of 
 #: default, not settable from Python): a peer that is alive but not reading (a frozen recorder)
 #: keeps the close handshake from going out for that long, and every process of the run then
 #: took 10 s to exit after its loop had ended. Past this bound the session is left to the
-#: process's exit, which closes its sockets; its peers see the link go.
-CLOSE_WAIT_S = 1.5
+#: process's exit, which closes its sockets; its peers see the link go. A live peer takes the
+#: last frames within BLOCK_CLOSE_US (1 s) or loses its link, so 5 s never cuts a flush short.
+CLOSE_WAIT_S = 5.0
 
 
 _CHUNK = {Channel.MEAS: "C_meas", Channel.ACT: "P_act", Channel.TELE: "O_tele", Channel.END: "CP_end"}

@@ -2,9 +2,10 @@
 
 The launcher validates the config (exit 2 before anything starts), picks a
 fresh run id and per-run endpoints, starts `dstr record` (unless disabled),
-`dstr controller` and `dstr plant` (forked by :mod:`dstr.zygote`, a process
-that has loaded their kernels and holds no Zenoh session, never by the
-launcher, which may), waits for them with timeouts, stops the
+`dstr controller` and `dstr plant` (in lockstep forked by :mod:`dstr.zygote`,
+a process that has loaded their kernels and holds no Zenoh session, never by
+the launcher, which may; in real time as fresh interpreters with
+:mod:`subprocess`), waits for them with timeouts, stops the
 survivor when one side fails, reports each exit status and prints the run's
 summary. ``transport = "inproc"`` runs both services as threads of this
 process instead.
@@ -229,7 +230,7 @@ def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path
     return cmd
 
 
-def _wait_file(path: Path, proc: subprocess.Popen, timeout: float) -> bool:
+def _wait_file(path: Path, proc: Child | subprocess.Popen, timeout: float) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if path.exists():
@@ -240,7 +241,7 @@ def _wait_file(path: Path, proc: subprocess.Popen, timeout: float) -> bool:
     return False
 
 
-def _stop(proc: Child, grace: float) -> int:
+def _stop(proc: Child | subprocess.Popen, grace: float) -> int:
     """SIGTERM, then SIGKILL after ``grace`` seconds; returns the exit status."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -344,7 +345,7 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         return _outcome(sys_, run_id, kind, plant, ctrl, None, exits, msgs, None, time.perf_counter() - t0,
                         stopped_by=stopped.get("signal"))
     run_dir = Path(tempfile.mkdtemp(prefix="dstr-", dir="/tmp"))
-    procs: dict[str, Child] = {}
+    procs: dict[str, Child | subprocess.Popen] = {}
     files = {}
     log_path = None
     try:
@@ -357,15 +358,21 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         if record:
             log_path = check_log_path(log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap"))
         order = (["record"] if record else []) + ["controller", "plant"]
-        zyg = shared_zygote(cfg.run.startup_timeout_s, cfg.run.mode)
+        zyg = shared_zygote(cfg.run.startup_timeout_s, cfg.run.mode) if cfg.run.mode == "lockstep" else None
         for role in order:
             out = run_dir / f"{role}.npz"
             err = open(run_dir / f"{role}.err", "w")
             files[role] = err
+            argv = _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None)
             with _signals_deferred():
-                procs[role] = zyg.spawn(
-                    _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None),
-                    err.name, name=f"dstr {role}")
+                if zyg is not None:
+                    procs[role] = zyg.spawn(argv, err.name, name=f"dstr {role}")
+                else:
+                    # real time: a fresh interpreter. Forked from the zygote, the real-time loop
+                    # missed 2-4 times as many deadlines here (283 and 437 against 118 and 192
+                    # overruns in 20 s, alternating, bench/realtime.py --transports zenoh)
+                    procs[role] = subprocess.Popen([sys.executable, "-m", "dstr", *argv], stdout=subprocess.DEVNULL,
+                                                   stderr=err, stdin=subprocess.DEVNULL)
             if on_spawn is not None:
                 on_spawn(role, procs[role])
             if role in ("record", "controller") and not _wait_file(Path(str(out) + ".ready"), procs[role],
@@ -492,7 +499,7 @@ RECORDER_STALL_S = 30.0
 RECORDER_MAX_S = 1800.0
 
 
-def _finalise_recorder(rec: Child, result: Path | None = None, stall_s: float = RECORDER_STALL_S,
+def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None, stall_s: float = RECORDER_STALL_S,
                        max_s: float = RECORDER_MAX_S) -> int:
     """SIGINT the recorder and wait for it while it makes progress on its backlog.
 
@@ -633,7 +640,7 @@ def _end_of_loop(procs: dict, exits: dict, on_loop_done) -> dict:
     return exits
 
 
-def _record_result(rec: Child) -> Path | None:
+def _record_result(rec: Child | subprocess.Popen) -> Path | None:
     """The recorder's ``--out`` path, from its command line."""
     args = rec.args if isinstance(rec.args, list) else []
     return Path(args[args.index("--out") + 1]) if "--out" in args else None

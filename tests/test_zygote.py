@@ -107,7 +107,7 @@ def test_a_killed_launcher_takes_the_zygote_and_every_child_with_it(tmp_path):
                          start_new_session=True)
     try:
         end = time.monotonic() + 90
-        while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < end:
+        while not (log.exists() and log.stat().st_size > 50_000) and time.monotonic() < end:
             assert p.poll() is None, p.stderr.read().decode()[-2000:]
             time.sleep(0.05)
         zygotes = _children(p.pid)
