@@ -15,9 +15,10 @@ reports its exit status to the launcher; :class:`Child` gives the launcher the s
 ``subprocess.Popen`` that it uses.
 
 The zygote ignores SIGINT, SIGTERM and SIGHUP: a signal to the process group (Ctrl-C) stops the
-run's processes, and the zygote must outlive them to report how they ended. It exits when the
-launcher closes its stdin or dies (PR_SET_PDEATHSIG), and its children, which ask for SIGTERM
-when their parent dies, then stop as they would with the launcher gone.
+run's processes, and the zygote must outlive them to report how they ended. It exits when its
+stdin ends: the launcher closed it, or died (even by SIGKILL: the kernel closes the pipe). Its
+children, which ask for SIGTERM when their parent dies, then stop as they would with the
+launcher gone.
 
 The zygote loads the kernels of the run modes it is asked for (``python -m dstr.zygote MODE``,
 then ``{"warm": MODE}``): a lockstep run does not wait for the real-time kernels to compile on
@@ -47,7 +48,6 @@ __all__ = ["Zygote", "Child", "ZygoteError", "shared_zygote", "serve", "PID_REPL
 #: bound is for a zygote that is stopped or starved).
 PID_REPLY_TIMEOUT_S = 30.0
 
-_PR_SET_PDEATHSIG = 1
 _PR_SET_NAME = 15
 
 
@@ -153,9 +153,9 @@ def serve(mode: str) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL))
-    if os.getppid() == 1:  # the launcher died before the prctl took effect
-        return 1
+    # No PR_SET_PDEATHSIG here: it fires when the launcher's *thread* that started us ends (a
+    # run in a thread of a program that runs several at once), not its process. The end of
+    # our stdin is the launcher's process ending, however it ends.
     inp, out = sys.stdin.fileno(), sys.stdout.fileno()
     try:
         _preload(mode)

@@ -127,3 +127,24 @@ def test_a_killed_launcher_takes_the_zygote_and_every_child_with_it(tmp_path):
         p.stderr.close()
     with open(log, "rb") as f:
         assert make_reader(f).get_summary() is not None, "the recorder did not finalise the log"
+
+
+def test_a_zygote_started_in_a_thread_outlives_that_thread(tmp_path):
+    """Runs in threads (several at once in one program) share the zygote that the first one
+    started: the end of that thread must not end it (PR_SET_PDEATHSIG would: it follows the
+    starting thread, not the process)."""
+    import threading
+
+    box = {}
+    th = threading.Thread(target=lambda: box.setdefault("z", Zygote(ready_timeout=120.0)))
+    th.start()
+    th.join(timeout=150)
+    z = box["z"]
+    try:
+        time.sleep(0.3)
+        assert _alive(z.pid) and z.alive
+        c = z.spawn(["configs"], str(tmp_path / "t.err"))
+        assert c.wait(timeout=PID_REPLY_TIMEOUT_S) == 0
+    finally:
+        z.close()
+    assert not _alive(z.pid)
