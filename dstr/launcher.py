@@ -495,6 +495,9 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
 #: The launcher waits for the recorder while its progress file grows; a recorder that writes
 #: nothing new for this long is hung, not slow [s], and is killed (its log keeps what it flushed).
 RECORDER_STALL_S = 30.0
+#: A recorder that has written its result (its log is final) is killed when it has not exited
+#: this long [s] after: twice a Zenoh session's bounded close (bus.zenoh_transport.CLOSE_WAIT_S).
+RECORDER_CLOSE_S = 10.0
 #: Whatever the progress, a finalising recorder is killed after this long [s].
 RECORDER_MAX_S = 1800.0
 
@@ -506,7 +509,7 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
     Progress is the frame count in ``<result>.progress`` (written at every chunk
     flush) or the appearance of its result file. No progress for ``stall_s``, or
     ``max_s`` in all, and it is killed; once it has written its result (the log is
-    finalised then) only a hung bus close is left, and it gets 5 s for that.
+    finalised then) only its bus close is left, and it gets :data:`RECORDER_CLOSE_S` for that.
     """
     from recording.recorder import read_progress
 
@@ -524,7 +527,7 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
                 if done_at is None and result.exists():
                     done_at = now
             if now - start >= max_s or (done_at is None and now - last_change > stall_s) or (
-                    done_at is not None and now - done_at > 5.0):
+                    done_at is not None and now - done_at > RECORDER_CLOSE_S):
                 rec.kill()
                 break
             time.sleep(0.02)

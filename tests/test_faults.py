@@ -226,8 +226,8 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
     assert f"interrupted by {sig}" in err and "Traceback" not in err, err
     assert "plant exit 130" in err and "controller exit 130" in err, err
     assert "log finalised" in err, err
-    # the recorder exits 0; should its bus close ever hang, the launcher kills it 5 s after it
-    # finalised the log, and says so
+    # the recorder exits 0; should its bus close ever hang, the launcher kills it 10 s after it
+    # finalised the log (dstr.launcher.RECORDER_CLOSE_S), and says so
     assert "record exit 0" in err or "record exit -9" in err, err
     end = time.monotonic() + 5
     while any(_alive(k) for k in kids) and time.monotonic() < end:
