@@ -304,28 +304,31 @@ class ZenohTransport(Transport):
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
 
     def _close(self) -> None:
-        for ent in [*self._publishers.values(), *self._subscribers]:
-            try:
-                ent.undeclare()
-            except Exception:  # already gone with the session; nothing to free
-                pass
+        ents = [*self._publishers.values(), *self._subscribers]
         self._publishers.clear()
         self._by_index = ()
         self._subscribers.clear()
         self._fifo = None
         session, self._session = self._session, None
-        if session is not None:
-            import threading
 
-            def close() -> None:
+        def close() -> None:
+            for ent in ents:
+                try:
+                    ent.undeclare()
+                except Exception:  # already gone with the session; nothing to free
+                    pass
+            if session is not None:
                 try:
                     session.close()
                 except zenoh.ZError:  # zenoh's own timeout: nothing more to free
                     pass
 
-            closer = threading.Thread(target=close, name="dstr-zenoh-close", daemon=True)
-            closer.start()
-            closer.join(CLOSE_WAIT_S)
+        # undeclaring and closing, both of which wait on a peer that does not read, bounded
+        import threading
+
+        closer = threading.Thread(target=close, name="dstr-zenoh-close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_WAIT_S)
 
     def _send(self, channel: Channel, data) -> None:
         try:
