@@ -63,6 +63,29 @@ class FeederBus:
         """Actuation and telemetry of the loop; dropped unless a subclass keeps them."""
 
 
+def children_of(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def alive(pid: int) -> bool:
+    """``pid`` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def run_all_at_once(cfgs, timeout: float = 120.0) -> dict:
     """``dstr.launcher.run`` of every config at the same time (one thread each, no recorder);
     returns {index: RunOutcome} for the runs that finished within ``timeout`` seconds."""

@@ -50,7 +50,7 @@ from dstr.summary import summary_text
 from recording.mcaplog import read_log
 from study.sampled import run_single
 from study.system import build_system
-from tests.conftest import ROOT, run_all_at_once
+from tests.conftest import ROOT, alive, children_of, run_all_at_once
 
 # long enough that a busy CPU's stalls (a second, under a parallel suite) are not a lost peer
 PEER_TIMEOUT = 1.5
@@ -173,27 +173,6 @@ def test_peer_sigkill_is_detected_and_the_survivor_goes_safe(seed_cfg, tmp_path,
 
 # --- SIGINT / SIGTERM to `dstr run` ------------------------------------------------------------
 
-def _children_of(pid: int) -> list[int]:
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.parametrize("sig, target, transport", [
     ("SIGINT", "group", "can"),      # Ctrl-C in a terminal: every process gets it
     ("SIGTERM", "launcher", "zenoh"),  # kill <pid>: only the launcher gets it
@@ -206,9 +185,9 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
                          text=True, start_new_session=True)
     try:
         _wait_for_log(log, 40_000)
-        zygotes = _children_of(p.pid)
+        zygotes = children_of(p.pid)
         assert len(zygotes) == 1, zygotes  # the launcher's children fork from one zygote
-        kids = _children_of(zygotes[0])
+        kids = children_of(zygotes[0])
         assert len(kids) == 3, kids  # record, controller, plant
         kids += zygotes
         t0 = time.monotonic()
@@ -230,9 +209,9 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
     # finalised the log (dstr.launcher.RECORDER_CLOSE_S), and says so
     assert "record exit 0" in err or "record exit -9" in err, err
     end = time.monotonic() + 5
-    while any(_alive(k) for k in kids) and time.monotonic() < end:
+    while any(alive(k) for k in kids) and time.monotonic() < end:
         time.sleep(0.05)
-    assert not [k for k in kids if _alive(k)], "a child (or the zygote) survived the launcher"
+    assert not [k for k in kids if alive(k)], "a child (or the zygote) survived the launcher"
     with open(log, "rb") as f:
         assert make_reader(f).get_summary() is not None, "log not finalised"
     L = read_log(log)

@@ -9,13 +9,12 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
 from dstr.zygote import PID_REPLY_TIMEOUT_S, Zygote
-from tests.conftest import ROOT
+from tests.conftest import ROOT, alive, children_of
 
 
 @pytest.fixture(scope="module")
@@ -33,21 +32,6 @@ def _fds(pid: int) -> list[str]:
         except OSError:
             pass
     return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
-def _children(pid: int) -> list[int]:
-    try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
 
 
 def test_the_zygote_is_one_thread_without_sockets(zyg):
@@ -93,7 +77,7 @@ def test_the_zygote_outlives_a_group_signal_and_reports_the_exits(zyg, tmp_path)
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         os.kill(zyg.pid, sig)
     time.sleep(0.2)
-    assert _alive(zyg.pid)
+    assert alive(zyg.pid)
     c = zyg.spawn(["configs"], str(tmp_path / "c.err"))
     assert c.wait(timeout=PID_REPLY_TIMEOUT_S) == 0
 
@@ -110,16 +94,16 @@ def test_a_killed_launcher_takes_the_zygote_and_every_child_with_it(tmp_path):
         while not (log.exists() and log.stat().st_size > 50_000) and time.monotonic() < end:
             assert p.poll() is None, p.stderr.read().decode()[-2000:]
             time.sleep(0.05)
-        zygotes = _children(p.pid)
+        zygotes = children_of(p.pid)
         assert len(zygotes) == 1, zygotes
-        kids = _children(zygotes[0])
+        kids = children_of(zygotes[0])
         assert len(kids) == 3, kids  # record, controller, plant
         p.kill()
         p.wait(timeout=10)
         end = time.monotonic() + 30
-        while any(_alive(k) for k in [*zygotes, *kids]) and time.monotonic() < end:
+        while any(alive(k) for k in [*zygotes, *kids]) and time.monotonic() < end:
             time.sleep(0.05)
-        assert not [k for k in [*zygotes, *kids] if _alive(k)], "a process outlived its launcher"
+        assert not [k for k in [*zygotes, *kids] if alive(k)], "a process outlived its launcher"
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
@@ -142,9 +126,9 @@ def test_a_zygote_started_in_a_thread_outlives_that_thread(tmp_path):
     z = box["z"]
     try:
         time.sleep(0.3)
-        assert _alive(z.pid) and z.alive
+        assert alive(z.pid) and z.alive
         c = z.spawn(["configs"], str(tmp_path / "t.err"))
         assert c.wait(timeout=PID_REPLY_TIMEOUT_S) == 0
     finally:
         z.close()
-    assert not _alive(z.pid)
+    assert not alive(z.pid)
