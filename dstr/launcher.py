@@ -526,9 +526,22 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
                     last, last_change = cur, now
                 if done_at is None and result.exists():
                     done_at = now
-            if now - start >= max_s or (done_at is None and now - last_change > stall_s) or (
-                    done_at is not None and now - done_at > RECORDER_CLOSE_S):
+            why = None
+            if now - start >= max_s:
+                why = f"was still finalising {max_s:g} s after its stop"
+            elif done_at is None and now - last_change > stall_s:
+                why = f"wrote nothing for {stall_s:g} s after its stop"
+            elif done_at is not None and now - done_at > RECORDER_CLOSE_S:
+                why = f"had not closed its bus {RECORDER_CLOSE_S:g} s after finalising its log"
+            if why is not None:
                 rec.kill()
+                rec.wait(timeout=10)
+                if result is not None:  # the run's messages show the recorder's stderr
+                    try:
+                        with open(result.with_name("record.err"), "a") as f:
+                            f.write(f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n")
+                    except OSError:
+                        pass
                 break
             time.sleep(0.02)
         rec.wait(timeout=10)

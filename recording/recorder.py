@@ -161,6 +161,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             drain_cap = 0.0
             close_at = float("inf")
             stop_ns = 0
+            armed_frames = 0  # frames written when the stall trace was last armed
             keep_ns = 0  # frames sent up to this [ns, the senders' clock] are the loop's, and recorded
             while True:
                 now = time.monotonic()
@@ -171,8 +172,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     draining = True
                     drain_cap = now + DRAIN_MAX_S
                     stop_ns = time.time_ns()  # the senders' clock: send_ns is time.time_ns() too
-                    # should closing ever hang, say where (stderr goes into the launcher's report)
-                    faulthandler.dump_traceback_later(DRAIN_MAX_S + 8.0, exit=False)
+                    # should draining ever hang, say where (stderr goes into the launcher's
+                    # report) before the launcher's stall limit kills us; re-armed at each flush
+                    # that writes frames, as the launcher's limit is
+                    faulthandler.dump_traceback_later(FINALISE_TRACE_S, exit=False)
+                    armed_frames = w.frames
                     # a Ctrl-C reaches every process at once: once the loop has ended (an END was
                     # seen) give the launcher a moment to hand over the run's outcome (it writes it
                     # when the loop processes have exited)
@@ -235,6 +239,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     w.flush()
                     progress.update(w.frames)
                     last_flush = time.monotonic()
+                    if draining and w.frames != armed_frames:
+                        faulthandler.dump_traceback_later(FINALISE_TRACE_S, exit=False)
+                        armed_frames = w.frames
             if on_loop_end is not None:
                 on_loop_end()  # the loop has ended; a late signal must not kill the finalising
             # finalising writes a few records and a small result: should it ever hang, say where
@@ -354,8 +361,9 @@ DRAIN_MAX_S = 600.0
 #: it reaches the loop, which takes a moment to stop; what it sent in that moment belongs in
 #: the log. Past it (only the recorder was signalled, the loop goes on) the recorder closes.
 STOP_GRACE_S = 3.0
-#: A recorder still finalising this long [s] after its loop ended writes every thread's stack
-#: to stderr (the launcher's report shows it): less than the launcher's stall limit.
+#: A recorder that has written no new frame this long [s] after its stop signal, or is still
+#: finalising this long after its loop ended, writes every thread's stack to stderr (the
+#: launcher's report shows it): less than the launcher's stall limit.
 FINALISE_TRACE_S = 20.0
 #: How long [s] a stopped recorder waits for the launcher's account of the frames the loop sent
 #: (it writes it once plant and controller have exited, the plant first): a run until stopped,

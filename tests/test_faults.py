@@ -139,7 +139,7 @@ def test_peer_sigkill_is_detected_and_the_survivor_goes_safe(seed_cfg, tmp_path,
     side = o.controller if survivor == "controller" else o.plant
     assert "kill_ns" in box, ("the kill never happened", box.get("error"), o.status, o.exits, o.messages)
     assert o.status == "peer_lost", (o.status, o.exits, o.messages)
-    assert o.exits[victim] == -signal.SIGKILL and o.exits[survivor] == 1 and o.exits["record"] == 0, o.exits
+    assert o.exits[victim] == -signal.SIGKILL and o.exits[survivor] == 1 and o.exits["record"] == 0, (o.exits, o.messages)
     assert o.first_failure == victim
     assert f"{victim} process killed by SIGKILL" in o.messages[victim]
     lost = "lost the plant simulator" if victim == "plant" else "lost the controller"
@@ -220,6 +220,37 @@ def test_dstr_run_interrupted_stops_every_child_and_finalises_the_log(tmp_path, 
     assert outcome["interrupted_by"] == sig and set(outcome["status"].values()) == {"interrupted"}, outcome
     assert {e["status"] for e in L.messages["end"]} == {2}  # END "interrupted"
     print(f"{sig} to {target} ({transport}): exit 130 after {stop_s:.2f} s; {err.strip().splitlines()[-1]}")
+
+
+@pytest.mark.parametrize("case", ["stalled", "not_closing"])
+def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why(tmp_path, monkeypatch, case):
+    """The launcher's bounded wait for the recorder: no progress for stall_s before its result,
+    or no exit RECORDER_CLOSE_S after it, and it is killed; the reason goes where the run's
+    messages come from (the recorder's stderr file)."""
+    from dstr import launcher
+
+    monkeypatch.setattr(launcher, "RECORDER_CLOSE_S", 0.3)
+    result = tmp_path / "record.npz"
+    if case == "not_closing":
+        result.write_bytes(b"done")  # it has finalised its log: only its bus close is left
+    # ignores the SIGINT that asks it to finalise, and writes nothing
+    p = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGINT, "
+                          "signal.SIG_IGN); print('up', flush=True); time.sleep(60)"],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline() == "up\n"
+        t0 = time.monotonic()
+        code = launcher._finalise_recorder(p, result, stall_s=0.5)
+        waited = time.monotonic() - t0
+    finally:
+        p.kill()
+        p.wait()
+    assert code == -signal.SIGKILL
+    bound = 0.5 if case == "stalled" else 0.3
+    assert bound <= waited < bound + 10.0, waited
+    why = {"stalled": "wrote nothing for 0.5 s after its stop",
+           "not_closing": "had not closed its bus 0.3 s after finalising its log"}[case]
+    assert (tmp_path / "record.err").read_text() == f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n"
 
 
 # --- bad frames injected into running lockstep runs ------------------------------------------
