@@ -6,12 +6,14 @@ Usage::
                          [--timeout-periods N] [--window-samples W]
 
 For each transport, `dstr run --mode realtime --duration inf` (h = 1 ms, the recorder on) runs
-in a session of its own. After a warm-up (``--warmup``, 10 s from the loop's start) the script
-samples the resident size (VmRSS of ``/proc/PID/status``) and the open descriptors
-(``/proc/PID/fd``) of every process of the run: the launcher, the plant, the controller and the
-recorder. It samples them again at the end, sends the launcher SIGTERM after M minutes (the
-normal end of a run until stopped; M minutes from the loop's start) and reads the run's JSON
-summary: status, cycles, overruns, whether the log is complete and what it misses.
+in a session of its own. Every 10 s from the loop's start the script samples the resident size
+(VmRSS of ``/proc/PID/status``) of every process of the run: the launcher, the plant, the
+controller and the recorder. After a warm-up (``--warmup``, 120 s from the loop's start: a Zenoh
+receiver's RSS rises for its first 60-100 s and then holds) it takes the reference sample of
+RSS and open descriptors (``/proc/PID/fd``); it takes them again at the end, sends the launcher
+SIGTERM after M minutes (the normal end of a run until stopped; M minutes from the loop's
+start) and reads the run's JSON summary: status, cycles, overruns, whether the log is complete
+and what it misses. The JSON has the whole RSS series.
 
 It exits 1 when any process's RSS grew by more than max(1 %, 2 MiB) (the absolute floor: the
 RSS of a Python process moves by a few hundred KiB on its own: allocator arenas, the first
@@ -48,6 +50,11 @@ RSS_GROWTH_FRACTION = 0.01
 RSS_GROWTH_FLOOR_KIB = 2048
 
 ROLES = ("launcher", "plant", "controller", "record")
+#: the RSS series (JSON ``rss_series_kib``) has a sample this often [s] from the loop's start
+SERIES_S = 10.0
+#: default warm-up [s]: a receiving Zenoh process's RSS rises for its first 60-100 s at ~2,000
+#: frames/s, and then holds (bench/zenoh_memory.py); the verdict is on what comes after
+WARMUP_S = 120.0
 
 
 def rss_kib(pid: int) -> int | None:
@@ -130,15 +137,33 @@ def soak(transport: str, minutes: float, warmup_s: float, log_dir: str, config: 
             raise RuntimeError(f"the run did not start within 120 s (exit {p.poll()})")
         t_loop = time.monotonic()
         row["startup_s"] = round(t_loop - t_launch, 1)
-        time.sleep(warmup_s)
-        start = sample(pids)
-        t_start, f_start = time.monotonic(), recorder_frames(pids["record"])
+        series: dict = {role: [] for role in pids}  # RSS [KiB] every SERIES_S from the loop's start
+
+        def take() -> dict:
+            now = sample(pids)
+            for role, v in now.items():
+                series[role].append(v["rss_kib"])
+            return now
+
+        take()
+        t_next = t_loop + SERIES_S
+        t_warm = t_loop + warmup_s
+        start = None
         t_stop = t_loop + 60.0 * minutes  # M minutes of loop, start-up not counted
         while time.monotonic() < t_stop and p.poll() is None:
-            time.sleep(min(1.0, max(0.0, t_stop - time.monotonic())))
+            now = time.monotonic()
+            if start is None and now >= t_warm:
+                start = take()
+                t_start, f_start = now, recorder_frames(pids["record"])
+            elif now >= t_next:
+                take()
+                t_next += SERIES_S
+            time.sleep(max(0.0, min(1.0, t_stop - time.monotonic())))
         if p.poll() is not None:
             row["ended_by_itself"] = True
-        end = sample(pids)
+        if start is None:
+            raise RuntimeError(f"the run ended within its {warmup_s:g} s warm-up (exit {p.poll()})")
+        end = take()
         f_end = recorder_frames(pids["record"])
         if f_start is not None and f_end is not None:
             # the loop sends ~3 frames a period: measurement, actuation, telemetry
@@ -173,10 +198,14 @@ def soak(transport: str, minutes: float, warmup_s: float, log_dir: str, config: 
             continue
         r0, r1 = a["rss_kib"], b["rss_kib"]
         grew = None if r0 is None or r1 is None else r1 - r0
+        seen = [v for v in series.get(role, []) if v is not None]
         procs[role] = {"rss_start_kib": r0, "rss_end_kib": r1, "rss_growth_kib": grew,
                        "rss_growth_pct": None if grew is None or not r0 else round(100.0 * grew / r0, 2),
+                       "rss_first_kib": seen[0] if seen else None, "rss_peak_kib": max(seen) if seen else None,
                        "fds_start": a["fds"], "fds_end": b["fds"]}
     row["processes"] = procs
+    row["rss_series_s"] = SERIES_S
+    row["rss_series_kib"] = series
     row["failures"] = _failures(row)
     return row
 
@@ -219,13 +248,14 @@ def _text(rows: dict, minutes: float, opts: str) -> str:
                      f"overruns {r.get('overruns')}, skipped {r.get('skipped_cycles')}; log_complete "
                      f"{r.get('log_complete')}, missing {r.get('missing') or 0}; metrics window "
                      f"{r.get('metrics_window')} of run.window_samples = {r.get('window_samples')}")
-        lines.append(f"  {'process':<11}{'RSS start':>12}{'RSS end':>12}{'growth':>11}{'growth %':>10}"
-                     f"{'fds start':>11}{'fds end':>9}")
+        lines.append(f"  {'process':<11}{'RSS at 0 s':>12}{'RSS start':>12}{'RSS end':>12}{'peak':>12}{'growth':>11}"
+                     f"{'growth %':>10}{'fds start':>11}{'fds end':>9}")
         for role, pr in r["processes"].items():
             if pr.get("missing"):
                 lines.append(f"  {role:<11} (not sampled)")
                 continue
-            lines.append(f"  {role:<11}{_v(pr['rss_start_kib']):>8} KiB{_v(pr['rss_end_kib']):>8} KiB"
+            lines.append(f"  {role:<11}{_v(pr.get('rss_first_kib')):>8} KiB{_v(pr['rss_start_kib']):>8} KiB"
+                         f"{_v(pr['rss_end_kib']):>8} KiB{_v(pr.get('rss_peak_kib')):>8} KiB"
                          f"{_v(pr['rss_growth_kib']):>7} KiB{_v(pr['rss_growth_pct']):>9} %{_v(pr['fds_start']):>11}"
                          f"{_v(pr['fds_end']):>9}")
         if r.get("recorder_frames_per_s") is not None:
@@ -242,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, required=True, help="length of each run (min)")
     ap.add_argument("--transports", default="zenoh,can")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    ap.add_argument("--warmup", type=float, default=10.0, help="seconds after the loop starts before the first sample")
+    ap.add_argument("--warmup", type=float, default=WARMUP_S,
+                    help="seconds after the loop starts before the reference sample")
     ap.add_argument("--timeout-periods", type=int, default=2000,
                     help="run.timeout_periods (default 2000: 2 s; a soak measures memory over a long run, which a "
                          "stall of a loaded host must not end; overruns are still counted)")

@@ -137,7 +137,11 @@ def expm_small(M: np.ndarray) -> np.ndarray:
                 E[i, j] += term[i, j]
     for _ in range(s):
         _matmul(E, E, tmp)
-        E[:, :] = tmp
+        # element by element: a slice assignment from an array compiles numba's shape-mismatch
+        # message (its string formatting), which made this function ~10 s slower to compile
+        for i in range(n):
+            for j in range(n):
+                E[i, j] = tmp[i, j]
     return E
 
 

@@ -46,7 +46,8 @@ def _rk4(c, a0, a1, b, ck, cp, z0, dt, n, Z):
     zt = np.empty(7)
     t2 = np.empty(2)
     t5 = np.empty(5)
-    Z[0, :] = z0
+    for i in range(7):  # element by element: see controller.zoh.expm_small
+        Z[0, i] = z0[i]
     for k in range(n - 1):
         t = k * dt
         z = Z[k]

@@ -336,7 +336,9 @@ def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(seed_cfg, tmp_pa
 
     from dstr.processes import loop_cpus
 
-    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=8.0)
+    # the threads are read about 0.6 s after the loop thread moved onto its CPU: 4 s of loop
+    # leave a stalled host more than 3 s for that
+    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=4.0)
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000))  # see rt_run
     allowed = os.sched_getaffinity(0)
     loop = loop_cpus(cfg, allowed)

@@ -103,7 +103,7 @@ def test_run_until_stopped_ends_on_sigterm(tmp_path, transport, to_group):
 
 
 def test_realtime_run_until_stopped(tmp_path):
-    """Real time over Zenoh for ~3 s, then SIGTERM: stopped, its log's completeness reported, no
+    """Real time over Zenoh for ~1.3 s, then SIGTERM: stopped, its log's completeness reported, no
     traceback (exit 3 is allowed: on a loaded host the recorder may miss frames, and says so)."""
     cfg = tmp_path / "rt.toml"
     # a loss window of 3 s: a host under load may stall the loop for a while; this test is
@@ -111,7 +111,7 @@ def test_realtime_run_until_stopped(tmp_path):
     cfg.write_text("[run]\ntimeout_periods = 3000\n")
     p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", "--config", str(cfg))
     _wait_for_log(p, log, 300 * LOG_BYTES_PER_SAMPLE)
-    time.sleep(3.0)
+    time.sleep(1.0)
     rc, out, err = _stop(p, to_group=False)
     assert "Traceback" not in err, err
     assert rc in (0, 3), (rc, out.get("status"), err[-3000:])
