@@ -31,6 +31,7 @@ channels; a subscriber per channel let an END overtake the last TELE.
 
 from __future__ import annotations
 
+import array
 import errno
 import json
 import os
@@ -210,6 +211,29 @@ def _remove_stale_socket(endpoint: str) -> None:
         probe.close()
 
 
+#: "block": by default frames wait for the reader in this many preallocated slots [frames] (16 s
+#: of a loop process's 1,000 frames/s at 1 kHz; the recorder, which takes 3,000, asks for more) ...
+RING_FRAMES = 1 << 14
+#: ... of this many bytes each (a frame of dstr's wire is 48; a longer one is a bad frame)
+RING_SLOT = 64
+
+
+class _Ring:
+    """Preallocated receive slots. A queue of frame objects that a stalled reader lets grow
+    leaves its high-water mark in the process's memory (the allocator keeps what a backlog
+    took: a 1 kHz soak's receivers grew by 1-5 MiB after a stall of the VM); frames copied into
+    fixed slots, with the queue holding only a preallocated slot number, take no memory that a
+    backlog could leave behind."""
+
+    def __init__(self, n: int) -> None:
+        self.mv = memoryview(bytearray(n * RING_SLOT))
+        self.lens = [0] * n  # frame lengths, <= RING_SLOT: small ints, shared objects
+        self.chans: list = [None] * n
+        self.recv_ns = array.array("q", bytes(8 * n))  # receive times [ns], stored unboxed
+        self.ids = tuple(range(n))  # the slot numbers the queue carries: made once
+        self.head = [0]  # the next slot to fill (zenoh's thread only)
+
+
 class ZenohTransport(Transport):
     """Endpoint on an embedded Zenoh session.
 
@@ -225,6 +249,9 @@ class ZenohTransport(Transport):
         "block" only: most frames the receive queue holds (0: unbounded). A frame that
         arrives at a full queue is dropped and counted in :attr:`dropped` (per channel):
         a reader that falls behind costs memory up to this bound, never the senders' time.
+    ring_frames : int
+        "block" only: preallocated slots (:data:`RING_SLOT` bytes each) the first
+        ``ring_frames - 1`` queued frames wait in; a longer backlog queues frame objects.
     wait : {"block", "spin"}
         "block": a Python callback on zenoh's thread queues each frame and wakes the reader.
         "spin": frames wait in zenoh's own FIFO (no Python thread on the delivery path, so
@@ -235,11 +262,15 @@ class ZenohTransport(Transport):
     CAN_SPIN = True
 
     def __init__(self, settings: ZenohSettings, run_id: str,
-                 subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0) -> None:
+                 subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0,
+                 ring_frames: int = RING_FRAMES) -> None:
         super().__init__(run_id, subscribe, wait)
         if not (isinstance(queue_frames, int) and queue_frames >= 0):
             raise TransportConfigError(f"queue_frames: must be an int >= 0, got {queue_frames!r}")
+        if not (isinstance(ring_frames, int) and ring_frames >= 2):
+            raise TransportConfigError(f"ring_frames: must be an int >= 2, got {ring_frames!r}")
         self.queue_frames = queue_frames
+        self.ring_frames = ring_frames
         #: frames dropped at a full receive queue, per channel name
         self.dropped = {ch.value: 0 for ch in Channel}
         if _BAD_CHUNK_CHARS.intersection(run_id):
@@ -253,6 +284,7 @@ class ZenohTransport(Transport):
         self._by_index: tuple = ()  # publishers in channel_index order (the send path)
         self._subscribers: list[Any] = []
         self._fifo = None  # the subscriber's FIFO handler in "spin" mode
+        self._ring: _Ring | None = None  # "block": the preallocated slots frames wait in
         self._by_key: dict[str, Channel] = {}
 
     def effective_settings(self) -> dict[str, Any]:
@@ -276,14 +308,34 @@ class ZenohTransport(Transport):
                 by_key = self._by_key = {self.key_expr(ch): ch for ch in self.subscribe}
                 put, get, size, cap = self._queue.put, by_key.get, self._queue.qsize, self.queue_frames
                 dropped = self.dropped
+                nslots = self.ring_frames
+                ring = self._ring = _Ring(nslots)
+                mv, lens, chans, stamps, ids, head = ring.mv, ring.lens, ring.chans, ring.recv_ns, ring.ids, ring.head
+                free = nslots - 1  # a slot the reader is copying out is not queued any more
 
                 def on_sample(sample, _now=time.time_ns):
                     ch = get(str(sample.key_expr))
                     if ch is not None:
-                        if cap and size() >= cap:
+                        n = size()
+                        if cap and n >= cap:
                             dropped[ch.value] += 1  # the reader is this far behind: say so, do not stall
                             return
-                        put((ch, sample.payload.to_bytes(), _now()))
+                        data = sample.payload.to_bytes()
+                        ln = len(data)
+                        if n < free and ln <= RING_SLOT:
+                            # into the next preallocated slot (slots are taken in queue order, so
+                            # with fewer than `free` queued it is not in use): the queue holds only
+                            # the slot's number, one of ring.ids, so a backlog allocates nothing
+                            i = head[0]
+                            head[0] = i + 1 if i + 1 < nslots else 0
+                            o = i * RING_SLOT
+                            mv[o:o + ln] = data
+                            lens[i] = ln
+                            chans[i] = ch
+                            stamps[i] = _now()
+                            put(ids[i])
+                        else:  # a longer backlog, or an oversized (bad) frame: an object of its own
+                            put((ch, data, _now()))
 
                 key = _subscription(self.settings, self.run_id, self.subscribe)
                 if self.wait == "spin":
@@ -351,9 +403,14 @@ class ZenohTransport(Transport):
             if timeout <= 0.0:
                 if self._queue.empty():  # a raised queue.Empty would allocate on every empty poll
                     return None
-                ch, data, recv_ns = self._queue.get_nowait()
+                item = self._queue.get_nowait()
             else:
-                ch, data, recv_ns = self._queue.get(timeout=timeout)
+                item = self._queue.get(timeout=timeout)
         except queue.Empty:
             return None
+        if type(item) is int:  # a ring slot
+            ring = self._ring
+            o = item * RING_SLOT
+            return Received(ring.chans[item], bytes(ring.mv[o:o + ring.lens[item]]), ring.recv_ns[item])
+        ch, data, recv_ns = item
         return Received(ch, data, recv_ns)

@@ -142,7 +142,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         from bus.settings import ZenohSettings
 
         cap = int(os.environ.get(QUEUE_FRAMES_ENV, "0") or 0) or RECORDER_QUEUE_FRAMES
-        backend = {"queue_frames": cap} if isinstance(settings, ZenohSettings) else {}
+        # a recorder takes the loop's three frames a period: a deeper preallocated ring (4 MiB,
+        # 22 s of 1 kHz) keeps a backlog out of its memory's high-water mark
+        backend = {"queue_frames": cap, "ring_frames": RECORDER_RING_FRAMES} if isinstance(settings, ZenohSettings) else {}
         with open_transport(settings, run_id, subscribe, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread only, after the transport's own threads have started: they
@@ -395,6 +397,8 @@ def _lower_priority() -> None:
 #: behind by before it drops (and counts, and the log says which) rather than grow without
 #: bound. The counterpart of the CAN socket buffer below.
 RECORDER_QUEUE_FRAMES = 1 << 20
+#: Zenoh: the recorder's preallocated receive slots [frames] (bus.zenoh_transport.RING_FRAMES)
+RECORDER_RING_FRAMES = 1 << 16
 #: Fault injection for tests: a smaller bound on the Zenoh receive queue [frames].
 QUEUE_FRAMES_ENV = "DSTR_FAULT_RECORDER_QUEUE_FRAMES"
 

@@ -103,6 +103,27 @@ def run_all_at_once(cfgs, timeout: float = 120.0) -> dict:
     return outs
 
 
+def dstr_main(*args: str):
+    """``dstr ARGS`` through :func:`dstr.cli.main` in this process: the same code a console
+    command runs, without an interpreter's start-up (imports and numba's cache) each time.
+    Returns a ``subprocess.CompletedProcess`` with the exit code and what went to stdout and
+    stderr. For commands that start nothing (report, replay); tests of the real command keep
+    running it as one."""
+    import contextlib
+    import io
+    import subprocess
+
+    from dstr.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse
+            rc = exc.code if isinstance(exc.code, int) else 2
+    return subprocess.CompletedProcess(["dstr", *args], rc, out.getvalue(), err.getvalue())
+
+
 def replace_sim(cfg, **kw):
     """A copy of ``cfg`` with [simulation] fields replaced."""
     return dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, **kw))

@@ -216,6 +216,58 @@ def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir
         open_transport(sa, run, frozenset({Channel.MEAS}), queue_frames=-1)
 
 
+def test_zenoh_backlog_waits_in_preallocated_slots_in_order(sockdir):
+    """A reader that falls behind: the first ``ring_frames - 1`` queued frames wait in the
+    preallocated ring, the rest (and any frame longer than a slot) as objects of their own.
+    Every frame comes out once, in order, byte for byte, across the ring's wrap; and a backlog
+    inside the ring takes ~8 bytes of Python memory per frame (the queue's pointer), where a
+    frame object took ~200."""
+    import tracemalloc
+
+    from bus.zenoh_transport import RING_SLOT
+
+    run = _run_id()
+    sa, sb = _pair("zenoh", sockdir)
+    with open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=8) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        frames = []
+        for rnd in range(3):  # three backlogs, each longer than the ring, so slots are reused
+            sent = [_meas(run, 1 + rnd * 40 + i) for i in range(30)]
+            sent[5] = sent[5] + bytes(RING_SLOT)  # longer than a slot: queued as an object
+            frames += sent
+            for f in sent:
+                b.send(Channel.MEAS, f)
+            got = [rx.data for rx in _drain(a, 0.5)]
+            assert got == sent, rnd
+    with pytest.raises(TransportConfigError, match="ring_frames"):
+        open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=1)
+    run = _run_id()
+    sa, sb = _pair("zenoh", sockdir, "m")
+    with open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=4096) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        n = 3000
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            for seq in range(1, n + 1):
+                b.send(Channel.MEAS, _meas(run, seq))
+            deadline = time.monotonic() + 10.0
+            while a._queue.qsize() < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert a._queue.qsize() == n
+            held = tracemalloc.get_traced_memory()[0] - before
+        finally:
+            tracemalloc.stop()
+        print(f"{held / n:.1f} bytes of Python memory per queued frame")
+        assert held < 32 * n, f"{held / n:.1f} bytes per queued frame"
+        got = [codec.decode(rx.data, codec.run_tag_for(run)).seq for rx in _drain(a, 0.5)]
+        assert got == list(range(1, n + 1))
+
+
 def test_unknown_wait_mode_is_refused(sockdir):
     with pytest.raises(TransportConfigError, match="wait"):
         open_transport(_pair("inproc", sockdir)[0], _run_id(), ALL, "poll")

@@ -25,7 +25,7 @@ from recording.mcaplog import FLUSH_DELAY_ENV, read_log
 from recording.seqranges import SeqRanges, missing_ranges, ranges_of
 from study.sampled import run_single
 from study.system import build_system
-from tests.conftest import ROOT
+from tests.conftest import ROOT, dstr_main
 
 BUS = ("zenoh", "can")
 
@@ -77,7 +77,7 @@ def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, t
         assert out["log_missing"][key] == [[have[0][1] + 1, 2000]], (key, have, out["log_missing"])
         firsts.append(have[0][1] + 1)
     assert k == min(firsts), (k, firsts)
-    r = _dstr("report", str(log), "--json")
+    r = dstr_main("report", str(log), "--json")
     assert r.returncode == 0, r.stderr[-2000:]
 
 
@@ -121,7 +121,7 @@ def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, 
         assert missing == dropped.get(key, 0), (key, missing, dropped)
         held = sum(b - a + 1 for a, b in _seqs(L, key))
         assert held + missing == 2001, (key, held, missing)
-    p = _dstr("report", str(log), "--json", timeout=120)
+    p = dstr_main("report", str(log), "--json")
     assert p.returncode == 0, p.stderr
 
 

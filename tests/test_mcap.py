@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -17,14 +15,13 @@ from mcap.reader import make_reader
 from dstr.config import with_overrides
 from dstr.launcher import run
 from recording.mcaplog import TOPICS, read_log
-from tests.conftest import ROOT
+from tests.conftest import dstr_main
 
 BUS = ("zenoh", "can")
 
 
-def dstr(*args, timeout=180):
-    return subprocess.run([sys.executable, "-m", "dstr", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
+# report and replay in this process (tests/test_faults.py runs them as real commands)
+dstr = dstr_main
 
 
 @pytest.mark.parametrize("transport", BUS)
