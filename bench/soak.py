@@ -13,7 +13,8 @@ receiver's RSS rises for its first 60-100 s and then holds) it takes the referen
 RSS and open descriptors (``/proc/PID/fd``); it takes them again at the end, sends the launcher
 SIGTERM after M minutes (the normal end of a run until stopped; M minutes from the loop's
 start) and reads the run's JSON summary: status, cycles, overruns, whether the log is complete
-and what it misses. The JSON has the whole RSS series.
+and what it misses. The RSS compared is the median of the samples in the first minute after the
+warm-up ("start") and in the last minute ("end"); the JSON has the whole series.
 
 It exits 1 when any process's RSS grew by more than max(1 %, 2 MiB) (the absolute floor: the
 RSS of a Python process moves by a few hundred KiB on its own: allocator arenas, the first
@@ -55,6 +56,8 @@ SERIES_S = 10.0
 #: default warm-up [s]: a receiving Zenoh process's RSS rises for its first 60-100 s at ~2,000
 #: frames/s, and then holds (bench/zenoh_memory.py); the verdict is on what comes after
 WARMUP_S = 120.0
+#: the verdict compares the median RSS of the first and of the last this long [s] of the samples
+VERDICT_WINDOW_S = 60.0
 
 
 def rss_kib(pid: int) -> int | None:
@@ -138,9 +141,11 @@ def soak(transport: str, minutes: float, warmup_s: float, log_dir: str, config: 
         t_loop = time.monotonic()
         row["startup_s"] = round(t_loop - t_launch, 1)
         series: dict = {role: [] for role in pids}  # RSS [KiB] every SERIES_S from the loop's start
+        stamps: list = []  # [s from the loop's start] of each sample
 
         def take() -> dict:
             now = sample(pids)
+            stamps.append(time.monotonic() - t_loop)
             for role, v in now.items():
                 series[role].append(v["rss_kib"])
             return now
@@ -196,7 +201,14 @@ def soak(transport: str, minutes: float, warmup_s: float, log_dir: str, config: 
         if not a or not b:
             procs[role] = {"missing": True}
             continue
-        r0, r1 = a["rss_kib"], b["rss_kib"]
+        # medians over the first and the last minute (at most a quarter of the sampled time) of
+        # the series: a single sample reads the allocator's moment-to-moment swings (±2 MiB in a
+        # recorder, as its chunk buffers fill and flush) as growth
+        span = min(VERDICT_WINDOW_S, (60.0 * minutes - warmup_s) / 4.0)
+        r0 = _median([v for t, v in zip(stamps, series.get(role, [])) if warmup_s <= t <= warmup_s + span])
+        r1 = _median([v for t, v in zip(stamps, series.get(role, [])) if t >= stamps[-1] - span])
+        r0 = a["rss_kib"] if r0 is None else r0
+        r1 = b["rss_kib"] if r1 is None else r1
         grew = None if r0 is None or r1 is None else r1 - r0
         seen = [v for v in series.get(role, []) if v is not None]
         procs[role] = {"rss_start_kib": r0, "rss_end_kib": r1, "rss_growth_kib": grew,
@@ -208,6 +220,11 @@ def soak(transport: str, minutes: float, warmup_s: float, log_dir: str, config: 
     row["rss_series_kib"] = series
     row["failures"] = _failures(row)
     return row
+
+
+def _median(values: list) -> int | None:
+    vals = sorted(v for v in values if v is not None)
+    return vals[len(vals) // 2] if vals else None
 
 
 def _failures(row: dict) -> list[str]:
