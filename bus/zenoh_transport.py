@@ -221,9 +221,8 @@ RING_SLOT = 64
 class _Ring:
     """Preallocated receive slots. A queue of frame objects that a stalled reader lets grow
     leaves its high-water mark in the process's memory (the allocator keeps what a backlog
-    took: a 1 kHz soak's receivers grew by 1-5 MiB after a stall of the VM); frames copied into
-    fixed slots, with the queue holding only a preallocated slot number, take no memory that a
-    backlog could leave behind."""
+    took); frames copied into fixed slots, with the queue holding only a preallocated slot
+    number, take no memory that a backlog could leave behind."""
 
     def __init__(self, n: int) -> None:
         self.mv = memoryview(bytearray(n * RING_SLOT))
