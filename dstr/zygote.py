@@ -279,6 +279,12 @@ class Zygote:
                     self._codes[int(msg["exit"])] = int(msg["code"])
                     self._cond.notify_all()
             else:
+                if "pid" in msg:
+                    # a new child: the kernel may have given it the pid of one that ended before
+                    # (pid_max is 32,768 here, and a suite's threads and processes wrap it), whose
+                    # exit came earlier on this pipe; that status is not the new child's
+                    with self._cond:
+                        self._codes.pop(int(msg["pid"]), None)
                 self._replies.put(msg)
         with self._cond:
             self.alive = False
