@@ -51,6 +51,22 @@ def _wait_for_log(p: subprocess.Popen, log: Path, size: int, timeout: float = 90
     pytest.fail(f"the log did not reach {size} bytes within {timeout:g} s")
 
 
+def _wait_for_actuations(p: subprocess.Popen, log: Path, n: int, timeout: float = 90.0) -> None:
+    """Until the (unfinished) log holds ``n`` actuation frames; fails on timeout or exit."""
+    from recording.mcaplog import read_log
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if len(read_log(log).messages.get("act", ())) >= n:
+            return
+        if p.poll() is not None:
+            out, err = p.communicate()
+            pytest.fail(f"dstr run exited {p.returncode} before it was stopped:\n{err[-3000:]}")
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGKILL)
+    pytest.fail(f"the log did not hold {n} actuations within {timeout:g} s")
+
+
 def _session_members(sid: int) -> list[int]:
     """Live processes of session ``sid`` (the launcher's children share it)."""
     out = []
@@ -103,15 +119,18 @@ def test_run_until_stopped_ends_on_sigterm(tmp_path, transport, to_group):
 
 
 def test_realtime_run_until_stopped(tmp_path):
-    """Real time over Zenoh for ~1.3 s, then SIGTERM: stopped, its log's completeness reported, no
-    traceback (exit 3 is allowed: on a loaded host the recorder may miss frames, and says so)."""
+    """Real time over Zenoh until the log holds 150 cycles' actuations, then SIGTERM: stopped, its
+    log's completeness reported, no traceback (exit 3 is allowed: on a loaded host the recorder may
+    miss frames, and says so)."""
     cfg = tmp_path / "rt.toml"
     # a loss window of 3 s: a host under load may stall the loop for a while; this test is
     # about how a run ends, not about deadlines
     cfg.write_text("[run]\ntimeout_periods = 3000\n")
     p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", "--config", str(cfg))
     _wait_for_log(p, log, 300 * LOG_BYTES_PER_SAMPLE)
-    time.sleep(1.0)
+    # the plant's measurements come first (it starts before the controller's loop): stop once the
+    # log holds the actuations of 150 cycles, however late a loaded host started the loop
+    _wait_for_actuations(p, log, 150)
     rc, out, err = _stop(p, to_group=False)
     assert "Traceback" not in err, err
     assert rc in (0, 3), (rc, out.get("status"), err[-3000:])
