@@ -281,8 +281,8 @@ class Zygote:
             else:
                 if "pid" in msg:
                     # a new child: the kernel may have given it the pid of one that ended before
-                    # (pid_max is 32,768 here, and a suite's threads and processes wrap it), whose
-                    # exit came earlier on this pipe; that status is not the new child's
+                    # (pids go round pid_max, 32,768 here, in a long-lived launcher), whose exit
+                    # came earlier on this pipe; that status is not the new child's
                     with self._cond:
                         self._codes.pop(int(msg["pid"]), None)
                 self._replies.put(msg)

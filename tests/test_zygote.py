@@ -135,8 +135,8 @@ def test_a_zygote_started_in_a_thread_outlives_that_thread(tmp_path):
 
 
 def test_a_reused_pid_is_a_new_child_not_the_old_ones_exit():
-    """The kernel reuses pids (pid_max is 32,768 on this machine, and a suite's threads and
-    processes go round it): a child whose pid an earlier, ended child had must read as running,
+    """The kernel reuses pids (they go round pid_max, 32,768 on this machine, in a launcher that
+    lives long enough): a child whose pid an earlier, ended child had must read as running,
     not with that child's exit status. The reader sees the zygote's lines in order: the old
     child's exit, then the fork reply that hands its pid out again, then the new child's exit."""
     import io
