@@ -38,20 +38,14 @@ _HERE = Path(__file__).resolve().parent
 if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
     sys.path[0] = str(_HERE.parent)
 
+from bench.soak import rss_kib  # noqa: E402  (after the checkout root is on sys.path)
+
 __all__ = ["main"]
 
 RECEIVERS = ("callback", "fifo", "transport", "transport-spin")
 #: the receiver samples its RSS this often after the warm-up [s]
 SAMPLE_EVERY_S = 5.0
 _RUN_ID = "memory"
-
-
-def _rss_kib() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    raise RuntimeError("no VmRSS in /proc/self/status")
 
 
 def _settings(d: str, me: str, other: str):
@@ -95,7 +89,7 @@ def _receiver(d: str, kind: str, seconds: float, warmup: float) -> dict:
     def mark() -> None:
         now = time.monotonic()
         if now >= nxt[0] and now < end - 3.0:
-            marks.append((now - t0, n[0], _rss_kib()))
+            marks.append((now - t0, n[0], rss_kib(os.getpid())))
             nxt[0] += SAMPLE_EVERY_S
 
     if kind.startswith("transport"):

@@ -518,6 +518,7 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
         start = last_change = time.monotonic()
         last = read_progress(result) if result is not None else None
         done_at = None
+        why = None
         while rec.poll() is None:
             now = time.monotonic()
             if result is not None:
@@ -526,7 +527,6 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
                     last, last_change = cur, now
                 if done_at is None and result.exists():
                     done_at = now
-            why = None
             if now - start >= max_s:
                 why = f"was still finalising {max_s:g} s after its stop"
             elif done_at is None and now - last_change > stall_s:
@@ -535,16 +535,15 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
                 why = f"had not closed its bus {RECORDER_CLOSE_S:g} s after finalising its log"
             if why is not None:
                 rec.kill()
-                rec.wait(timeout=10)
-                if result is not None:  # the run's messages show the recorder's stderr
-                    try:
-                        with open(result.with_name("record.err"), "a") as f:
-                            f.write(f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n")
-                    except OSError:
-                        pass
                 break
             time.sleep(0.02)
         rec.wait(timeout=10)
+        if why is not None and result is not None:  # the run's messages show the recorder's stderr
+            try:
+                with open(result.with_name("record.err"), "a") as f:
+                    f.write(f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n")
+            except OSError:
+                pass
     return rec.returncode
 
 

@@ -9,6 +9,7 @@ at the end of each test.  Every wait has a timeout.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -195,15 +196,23 @@ def test_spinning_reader_gets_every_frame_in_send_order(kind, sockdir):
         assert got == sent
 
 
+@contextlib.contextmanager
+def _zenoh_meas_link(sockdir: str, run: str, name: str = "x", **backend):
+    """(a, b): ``a`` receives MEAS (with the Zenoh ``backend`` options), ``b`` sends it; the
+    link is up and nothing is pending at ``a``."""
+    sa, sb = _pair("zenoh", sockdir, name)
+    with open_transport(sa, run, frozenset({Channel.MEAS}), **backend) as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        yield a, b
+
+
 def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir):
     """A reader that never reads (a starved recorder) holds at most ``queue_frames`` frames: the
     oldest stay, in order, and every later one is counted as dropped, so the log can say so."""
     run = _run_id()
-    sa, sb = _pair("zenoh", sockdir)
-    with open_transport(sa, run, frozenset({Channel.MEAS}), queue_frames=10) as a, \
-            open_transport(sb, run, frozenset({Channel.ACT})) as b:
-        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
-        _drain(a, 0.2)
+    with _zenoh_meas_link(sockdir, run, queue_frames=10) as (a, b):
         for seq in range(1, 51):
             b.send(Channel.MEAS, _meas(run, seq))
         deadline = time.monotonic() + 10.0
@@ -213,7 +222,7 @@ def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir
         got = [codec.decode(rx.data, codec.run_tag_for(run)).seq for rx in _drain(a, 0.3)]
         assert got == list(range(1, 11))
     with pytest.raises(TransportConfigError, match="queue_frames"):
-        open_transport(sa, run, frozenset({Channel.MEAS}), queue_frames=-1)
+        open_transport(_pair("zenoh", sockdir)[0], run, frozenset({Channel.MEAS}), queue_frames=-1)
 
 
 def test_zenoh_backlog_waits_in_preallocated_slots_in_order(sockdir):
@@ -227,28 +236,18 @@ def test_zenoh_backlog_waits_in_preallocated_slots_in_order(sockdir):
     from bus.zenoh_transport import RING_SLOT
 
     run = _run_id()
-    sa, sb = _pair("zenoh", sockdir)
-    with open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=8) as a, \
-            open_transport(sb, run, frozenset({Channel.ACT})) as b:
-        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
-        _drain(a, 0.2)
-        frames = []
+    with _zenoh_meas_link(sockdir, run, ring_frames=8) as (a, b):
         for rnd in range(3):  # three backlogs, each longer than the ring, so slots are reused
             sent = [_meas(run, 1 + rnd * 40 + i) for i in range(30)]
             sent[5] = sent[5] + bytes(RING_SLOT)  # longer than a slot: queued as an object
-            frames += sent
             for f in sent:
                 b.send(Channel.MEAS, f)
             got = [rx.data for rx in _drain(a, 0.5)]
             assert got == sent, rnd
     with pytest.raises(TransportConfigError, match="ring_frames"):
-        open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=1)
+        open_transport(_pair("zenoh", sockdir)[0], run, frozenset({Channel.MEAS}), ring_frames=1)
     run = _run_id()
-    sa, sb = _pair("zenoh", sockdir, "m")
-    with open_transport(sa, run, frozenset({Channel.MEAS}), ring_frames=4096) as a, \
-            open_transport(sb, run, frozenset({Channel.ACT})) as b:
-        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
-        _drain(a, 0.2)
+    with _zenoh_meas_link(sockdir, run, "m", ring_frames=4096) as (a, b):
         n = 3000
         tracemalloc.start()
         try:

@@ -37,34 +37,30 @@ def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path]:
     return p, log
 
 
-def _wait_for_log(p: subprocess.Popen, log: Path, size: int, timeout: float = 90.0) -> None:
-    """Until the log holds ``size`` bytes (the loop runs and is recorded); fails on timeout or exit."""
+def _wait_until(p: subprocess.Popen, done, what: str, timeout: float, poll_s: float) -> None:
+    """Until ``done()`` is true; fails (and kills the run) on timeout, fails if the run exits."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if log.exists() and log.stat().st_size >= size:
+        if done():
             return
         if p.poll() is not None:
             out, err = p.communicate()
             pytest.fail(f"dstr run exited {p.returncode} before it was stopped:\n{err[-3000:]}")
-        time.sleep(0.05)
+        time.sleep(poll_s)
     os.killpg(p.pid, signal.SIGKILL)
-    pytest.fail(f"the log did not reach {size} bytes within {timeout:g} s")
+    pytest.fail(f"the log did not {what} within {timeout:g} s")
+
+
+def _wait_for_log(p: subprocess.Popen, log: Path, size: int, timeout: float = 90.0) -> None:
+    """Until the log holds ``size`` bytes (the loop runs and is recorded); fails on timeout or exit."""
+    _wait_until(p, lambda: log.exists() and log.stat().st_size >= size, f"reach {size} bytes", timeout, 0.05)
 
 
 def _wait_for_actuations(p: subprocess.Popen, log: Path, n: int, timeout: float = 90.0) -> None:
     """Until the (unfinished) log holds ``n`` actuation frames; fails on timeout or exit."""
     from recording.mcaplog import read_log
 
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if len(read_log(log).messages.get("act", ())) >= n:
-            return
-        if p.poll() is not None:
-            out, err = p.communicate()
-            pytest.fail(f"dstr run exited {p.returncode} before it was stopped:\n{err[-3000:]}")
-        time.sleep(0.2)
-    os.killpg(p.pid, signal.SIGKILL)
-    pytest.fail(f"the log did not hold {n} actuations within {timeout:g} s")
+    _wait_until(p, lambda: len(read_log(log).messages.get("act", ())) >= n, f"hold {n} actuations", timeout, 0.2)
 
 
 def _session_members(sid: int) -> list[int]:
