@@ -25,6 +25,7 @@ __all__ = [
     "DirectSTR",
     "build_coefficients",
     "kernel_step",
+    "kernel_hold",
     "controller_rhs",
 ]
 
@@ -101,6 +102,20 @@ def kernel_step(c: np.ndarray, st: np.ndarray, x1: float, x2: float, r: float) -
     st[0] = c[0] * xm1 + c[1] * xm2 + c[4] * r
     st[1] = c[2] * xm1 + c[3] * xm2 + c[5] * r
     return u
+
+
+@njit(cache=True, nogil=True)
+def kernel_hold(c: np.ndarray, st: np.ndarray, r: float) -> None:
+    """Sample k without a measurement (it was lost): no control update (loop-safe).
+
+    The reference model advances (the controller knows r_k), the gains stay, and no
+    actuation is sent for k (DESIGN, "Network, sensor and plant effects"). The xm update
+    is :func:`kernel_step`'s, term for term.
+    """
+    xm1 = st[0]
+    xm2 = st[1]
+    st[0] = c[0] * xm1 + c[1] * xm2 + c[4] * r
+    st[1] = c[2] * xm1 + c[3] * xm2 + c[5] * r
 
 
 @njit(cache=True, nogil=True)

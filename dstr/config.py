@@ -21,6 +21,13 @@ from typing import Any
 __all__ = [
     "ConfigError",
     "PlantConfig",
+    "ActuatorDynamicsConfig",
+    "LossConfig",
+    "NetworkConfig",
+    "SensorConfig",
+    "ActuatorConfig",
+    "DisturbanceConfig",
+    "JITTERS",
     "ReferenceModelConfig",
     "AdaptationConfig",
     "CommandConfig",
@@ -62,7 +69,12 @@ MODES = ("lockstep", "realtime")
 #: pass). ``simulation.duration = inf``: `dstr run` runs until it is stopped (SIGINT or
 #: SIGTERM), keeping a window of the last ``run.window_samples`` samples, so it is exempt from
 #: MAX_SAMPLES; `dstr continuous` refuses it (:func:`require_finite_duration`).
-INF_ALLOWED: frozenset[str] = frozenset({"simulation.duration"})
+INF_ALLOWED: frozenset[str] = frozenset({"simulation.duration", "actuator.u_max"})
+#: Float keys that may be -inf (an actuator without a lower limit).
+NEG_INF_ALLOWED: frozenset[str] = frozenset({"actuator.u_min"})
+
+#: values of ``network.jitter``
+JITTERS = ("none", "uniform")
 
 #: Most samples N = round(duration / h) one finite run may have. A finite run keeps every
 #: sample in memory: about 100-150 B per sample in the controller (r, xm, theta, u, x and four
@@ -127,6 +139,17 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
+class ActuatorDynamicsConfig:
+    """Unmodelled actuator wa^2 / (s^2 + 2 za wa s + wa^2) between u and the plant; wa = 0: none.
+
+    wa: natural frequency (rad/s), za: damping ratio (-).
+    """
+
+    wa: float = 0.0
+    za: float = 0.7
+
+
+@dataclass(frozen=True)
 class PlantConfig:
     """Plant coefficients (known only to the plant simulator and the analysis)."""
 
@@ -134,6 +157,67 @@ class PlantConfig:
     a1: float = 1.1
     b: float = 1.4
     x0: tuple[float, ...] = (0.4, -0.2)
+    actuator_dynamics: ActuatorDynamicsConfig = field(default_factory=ActuatorDynamicsConfig)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Frame loss in one direction: Bernoulli ``p``, or Gilbert-Elliott when ``p_gb > 0``.
+
+    Gilbert-Elliott: a good and a bad state; a frame is lost with probability ``loss_good``
+    in the good state and ``loss_bad`` in the bad one; after each frame the chain moves
+    good -> bad with probability ``p_gb`` and bad -> good with ``p_bg``. It starts good.
+    """
+
+    p: float = 0.0
+    p_gb: float = 0.0
+    p_bg: float = 0.0
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Simulated network effects (lockstep and in process): seeded jitter and loss, or a trace.
+
+    ``jitter = "uniform"``: actuation k arrives ``j_k`` ~ U[0, jitter_max] (s) after
+    ``t_k + tau``. ``trace``: a CSV file (path relative to the working directory) whose
+    columns replace the seeded draws. Off by default.
+    """
+
+    seed: int = 0
+    jitter: str = "none"
+    jitter_max: float = 0.0
+    meas_loss: LossConfig = field(default_factory=LossConfig)
+    act_loss: LossConfig = field(default_factory=LossConfig)
+    trace: str = ""
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Measurement noise (Gaussian, standard deviation per state) and quantum per state; 0: none."""
+
+    noise_sigma: tuple[float, ...] = (0.0, 0.0)
+    quantum: tuple[float, ...] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    """The applied input: u quantised to ``quantum`` (0: none), then saturated to [u_min, u_max]."""
+
+    quantum: float = 0.0
+    u_min: float = -math.inf
+    u_max: float = math.inf
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Input disturbance d(t) = d0 + d1 sin(w_d t + phase): x2' = ... + b (u + d)."""
+
+    d0: float = 0.0
+    d1: float = 0.0
+    w_d: float = 0.0
+    phase: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -276,6 +360,10 @@ class Config:
     transport: TransportConfig = field(default_factory=TransportConfig)
     run: RunConfig = field(default_factory=RunConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
 def _type_name(tp: Any) -> str:
@@ -311,7 +399,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} must be a number, got {type(value).__name__} {value!r}")
         v = float(value)
-        if math.isnan(v) or (math.isinf(v) and not (v > 0.0 and _base_key(key) in INF_ALLOWED)):
+        inf_ok = (v > 0.0 and _base_key(key) in INF_ALLOWED) or (v < 0.0 and _base_key(key) in NEG_INF_ALLOWED)
+        if math.isnan(v) or (math.isinf(v) and not inf_ok):
             why = _INF_WHY.get(_base_key(key), "") if math.isinf(v) else ""
             raise ConfigError(f"{key} must be a finite number, got {value!r}{why}")
         return v
@@ -683,6 +772,104 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"transport.can.{exc}") from None
     _validate_sweep(cfg.sweep, boundaries=True)
     _check_sampled_plant(plant, [("simulation.h", s.h)] + [("sweep.h", v) for v in cfg.sweep.h])
+    _validate_effects(cfg)
+
+
+def _validate_trace(cfg: Config) -> None:
+    """``network.trace``: readable, long enough for the run, and not giving an effect twice."""
+    from plant_sim.trace_file import TraceError, read_trace
+
+    nw, s = cfg.network, cfg.simulation
+    if math.isinf(s.duration):
+        raise ConfigError("network.trace needs a finite simulation.duration (a trace has one row per sample k = 0..N)")
+    try:
+        tr = read_trace(nw.trace)
+    except TraceError as exc:
+        raise ConfigError(f"network.trace: {exc}") from None
+    need = round(s.duration / s.h) + 1
+    if tr.rows < need:
+        raise ConfigError(f"network.trace: the trace {nw.trace} has {tr.rows} rows, the run needs {need} (one per "
+                          f"sample k = 0..N, N = simulation.duration / simulation.h = {need - 1})")
+    twice = []
+    if tr.jitter_s is not None and nw.jitter != "none":
+        twice.append("jitter_s and network.jitter")
+    if tr.meas_lost is not None and (nw.meas_loss.p > 0.0 or nw.meas_loss.p_gb > 0.0):
+        twice.append("meas_lost and [network.meas_loss]")
+    if tr.act_lost is not None and (nw.act_loss.p > 0.0 or nw.act_loss.p_gb > 0.0):
+        twice.append("act_lost and [network.act_loss]")
+    if tr.noise is not None and any(v > 0.0 for v in cfg.sensor.noise_sigma):
+        twice.append("noise_x1/noise_x2 and sensor.noise_sigma")
+    if twice:
+        raise ConfigError(f"network.trace: the trace {nw.trace} and the config both give an effect ({'; '.join(twice)}): "
+                          "a trace column replaces the seeded draw, so leave that effect off in the config")
+    if tr.jitter_s is not None:
+        _samples("simulation.tau + max(trace jitter_s)", s.tau + float(tr.jitter_s.max()), "simulation.h", s.h,
+                 "the plant's delay line holds (tau + jitter) / h samples")
+
+
+def _probability(key: str, v: float) -> None:
+    if not 0.0 <= v <= 1.0:
+        raise ConfigError(f"{key} must be a probability in [0, 1], got {v!r}")
+
+
+def _validate_loss(key: str, lo: LossConfig) -> None:
+    for name in ("p", "p_gb", "p_bg", "loss_good", "loss_bad"):
+        _probability(f"{key}.{name}", getattr(lo, name))
+    if lo.p > 0.0 and lo.p_gb > 0.0:
+        raise ConfigError(f"{key}: give either p (Bernoulli loss) or p_gb, p_bg, loss_good, loss_bad "
+                          f"(Gilbert-Elliott), not both (p = {lo.p:g}, p_gb = {lo.p_gb:g})")
+    if lo.p_gb > 0.0 and not lo.p_bg > 0.0:
+        raise ConfigError(f"{key}.p_bg must be > 0 with p_gb = {lo.p_gb:g} (Gilbert-Elliott): with p_bg = 0 the "
+                          "first burst never ends")
+
+
+def _validate_effects(cfg: Config) -> None:
+    """The checks of ``[network]``, ``[sensor]``, ``[actuator]``, ``[disturbance]`` and
+    ``[plant.actuator_dynamics]`` (each off by default)."""
+    nw, s = cfg.network, cfg.simulation
+    if not 0 <= nw.seed < 2**63:
+        raise ConfigError(f"network.seed must be an integer in 0..2**63 - 1, got {nw.seed!r}")
+    if nw.jitter not in JITTERS:
+        raise ConfigError(f"network.jitter must be one of {', '.join(repr(j) for j in JITTERS)}, got {nw.jitter!r}")
+    if nw.jitter == "uniform" and not nw.jitter_max > 0.0:
+        raise ConfigError(f"network.jitter_max must be > 0 s with network.jitter = 'uniform', got {nw.jitter_max!r}")
+    if nw.jitter == "none" and nw.jitter_max != 0.0:
+        raise ConfigError(f"network.jitter_max = {nw.jitter_max:g} s has no effect with network.jitter = 'none' "
+                          "(set network.jitter = 'uniform')")
+    _samples("simulation.tau + network.jitter_max", s.tau + nw.jitter_max, "simulation.h", s.h,
+             "the plant's delay line holds (tau + jitter_max) / h samples")
+    _validate_loss("network.meas_loss", nw.meas_loss)
+    _validate_loss("network.act_loss", nw.act_loss)
+    sn = cfg.sensor
+    for key, vals in (("sensor.noise_sigma", sn.noise_sigma), ("sensor.quantum", sn.quantum)):
+        if len(vals) != 2:
+            raise ConfigError(f"{key} must have 2 entries (x1, x2), got {list(vals)}")
+        for i, v in enumerate(vals):
+            if not v >= 0.0:
+                raise ConfigError(f"{key}[{i}] must be >= 0 (0: none), got {v!r}")
+    a = cfg.actuator
+    if not a.quantum >= 0.0:
+        raise ConfigError(f"actuator.quantum must be >= 0 (0: none), got {a.quantum!r}")
+    if not a.u_min < a.u_max:
+        raise ConfigError(f"actuator.u_min ({a.u_min:g}) must be < actuator.u_max ({a.u_max:g})")
+    if not a.u_min <= 0.0 <= a.u_max:
+        raise ConfigError(f"actuator: [u_min, u_max] = [{a.u_min:g}, {a.u_max:g}] must contain 0 (the input before "
+                          "the first actuation, and the safe input)")
+    if not cfg.disturbance.w_d >= 0.0:
+        raise ConfigError(f"disturbance.w_d must be >= 0 rad/s, got {cfg.disturbance.w_d!r}")
+    ad = cfg.plant.actuator_dynamics
+    if not ad.wa >= 0.0:
+        raise ConfigError(f"plant.actuator_dynamics.wa must be >= 0 rad/s (0: none), got {ad.wa!r}")
+    if ad.wa > 0.0 and not ad.za > 0.0:
+        raise ConfigError(f"plant.actuator_dynamics.za must be > 0 (a stable actuator), got {ad.za!r}")
+    if nw.trace:
+        _validate_trace(cfg)
+    network_on = (nw.jitter != "none" or nw.trace != "" or nw.meas_loss.p > 0.0 or nw.meas_loss.p_gb > 0.0
+                  or nw.act_loss.p > 0.0 or nw.act_loss.p_gb > 0.0)
+    if cfg.run.mode == "realtime" and network_on:
+        raise ConfigError("run.mode = 'realtime' runs on the real bus, whose jitter and loss are the real ones: "
+                          "[network] jitter, loss and trace are for lockstep and in-process runs (remove them, "
+                          "or use run.mode = 'lockstep')")
 
 
 def require_finite_duration(cfg: Config, command: str) -> None:

@@ -16,23 +16,28 @@ the three sines per sample were most of a lane's cost.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 from numba import njit, prange
 
 from controller.command import command_value
-from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_step
+from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_hold, kernel_step
 from study.metrics import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
 from study.system import System, design_from_config, n_samples
+from plant_sim.augmented import NZ_MAX, GAMMA_TERMS, advance, augment, build_augmented, ring_slots, schedule
+from plant_sim.effects import (EC_AL, EC_ML, EC_TAL, EC_TML, Effects, draw_jitter, draw_lost,
+                               effect_coefficients, sense, stream_keys, trace_arrays)
 from plant_sim.exact import NPCOEF, build_plant_coefficients, plant_step
 
 __all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES",
-           "SERIAL_MAX_SAMPLES"]
+           "SERIAL_MAX_SAMPLES", "FX_COUNTERS"]
 
-#: Columns of a recorded trajectory.
-REC_COLUMNS = ("t", "r", "x1", "x2", "xm1", "xm2", "th1", "th2", "thr", "u", "V")
+#: Columns of a recorded trajectory: x is the plant's state, y what the controller measured,
+#: ``sent`` 1.0 where the controller updated and sent u_k (0.0: measurement k lost, u_k = 0
+#: recorded), ``ua`` the input acting on the plant just before t_k.
+REC_COLUMNS = ("t", "r", "x1", "x2", "xm1", "xm2", "th1", "th2", "thr", "u", "V", "y1", "y2", "sent", "ua")
 _NREC = len(REC_COLUMNS)
 
 #: Memory budget (bytes) of the batch runner's r_k tables; h values beyond it
@@ -102,6 +107,86 @@ def _run_lane(c, st, pc, x, line, m, ck, cp, rtab, use_tab, N, h, P, Ginv, absb,
     return N + 1, False
 
 
+#: Counters of an effects lane: measurements lost, actuations lost, stale arrivals dropped.
+FX_COUNTERS = ("meas_lost", "act_lost", "stale")
+
+
+@njit(cache=True, nogil=True)
+def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys, gst, tj, tml, tal, tn,
+                 ck, cp, rtab, use_tab, N, h, P, Ginv, absb, ts, xb, thb, eref, use_ref, acc, fin, cnt, rec,
+                 rec_on):
+    """:func:`_run_lane` with effects: the augmented exact plant, arrivals with jitter and loss
+    (newest wins), the sensor and the actuator (DESIGN, "Network, sensor and plant effects").
+
+    Metrics and V use the plant's state x; the controller sees the measurement y.
+    """
+    k_tail = int(0.75 * (N + 1))
+    acc_init(acc)
+    for k in range(N + 1):
+        t = k * h
+        if use_tab:
+            r = rtab[k]
+        else:
+            r = command_value(ck, cp, t)
+        x1 = z[0]
+        x2 = z[1]
+        fin[0] = x1
+        fin[1] = x2
+        for i in range(NSTATE):
+            fin[2 + i] = st[i]
+        bad = not (abs(x1) <= xb and abs(x2) <= xb)
+        for i in range(2, 5):
+            if not abs(st[i]) <= thb:
+                bad = True
+        if bad:
+            cnt[2] = aps[2]
+            return k, True
+        e1 = x1 - st[0]
+        e2 = x2 - st[1]
+        V = lyapunov_value(P, Ginv, absb, ts, e1, e2, st[2], st[3], st[4])
+        dep = 0.0
+        if use_ref:
+            dep = max(abs(e1 - eref[k, 0]), abs(e2 - eref[k, 1]))
+        acc_sample(acc, k, k_tail, e1, V, dep)
+        if rec_on:
+            rec[k, 0] = t
+            rec[k, 1] = r
+            rec[k, 2] = x1
+            rec[k, 3] = x2
+            rec[k, 4] = st[0]
+            rec[k, 5] = st[1]
+            rec[k, 6] = st[2]
+            rec[k, 7] = st[3]
+            rec[k, 8] = st[4]
+            rec[k, 10] = V
+            rec[k, 14] = aps[0]
+        m_lost = draw_lost(ec, EC_ML, EC_TML, keys[1], tml, k, gst, 0)
+        a_lost = draw_lost(ec, EC_AL, EC_TAL, keys[2], tal, k, gst, 1)
+        jit = draw_jitter(ec, keys, tj, k)
+        u = 0.0
+        if m_lost:
+            cnt[0] += 1.0
+            kernel_hold(c, st, r)
+            y1 = math.nan
+            y2 = math.nan
+        else:
+            y1, y2 = sense(ec, keys, tn, k, x1, x2)
+            u = kernel_step(c, st, y1, y2, r)
+            if a_lost:
+                cnt[1] += 1.0
+            else:
+                schedule(apc, ec, ring, k, u, jit)
+        if rec_on:
+            rec[k, 9] = u
+            rec[k, 11] = y1
+            rec[k, 12] = y2
+            rec[k, 13] = 0.0 if m_lost else 1.0
+        if k < N:
+            advance(apc, table, z, ring, aps, k, m_lo, m_hi, ev, tmp)
+    cnt[2] = aps[2]
+    return N + 1, False
+
+
 @njit(cache=True, nogil=True)
 def _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
                 EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy):
@@ -136,6 +221,44 @@ def _run_lanes_serial(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV,
                     EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy)
 
 
+@njit(cache=True, nogil=True)
+def _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
+                   ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV,
+                   dummy):
+    j = REFIDX[i]
+    use = j >= 0
+    jj = j if use else 0
+    q = RIDX[i]
+    tab = q >= 0
+    qq = q if tab else 0
+    s, d = _run_lane_fx(C[i], ST[i], APC[i], TABLES[TIDX[i]], Z[i], RING[i], APS[i], EV[i], TMP[i], MLO[i], MHI[i],
+                        EC[i], KEYS[i], GST[i], tj, tml, tal, tn, ck, cp, RTAB[qq], tab, NN[i], H[i], P, GINV[i],
+                        ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, False)
+    STEPS[i] = s
+    DIV[i] = d
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _run_lanes_fx(C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
+                  ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV):
+    dummy = np.zeros((1, _NREC))
+    for i in prange(C.shape[0]):
+        _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
+                       ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS,
+                       DIV, dummy)
+
+
+@njit(cache=True, nogil=True)
+def _run_lanes_fx_serial(C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal,
+                         tn, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT,
+                         STEPS, DIV):
+    dummy = np.zeros((1, _NREC))
+    for i in range(C.shape[0]):
+        _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
+                       ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS,
+                       DIV, dummy)
+
+
 #: Batches smaller than this many samples (or of one lane) run on the calling
 #: thread: a parallel region costs more than it saves there, and far more when
 #: the other core is busy (an OpenMP barrier then waits for a descheduled thread).
@@ -144,11 +267,13 @@ SERIAL_MAX_SAMPLES = 200_000
 
 @dataclass(frozen=True)
 class Lane:
-    """One configuration of a batch: sample period h (s), latency tau (s), Gamma scale (-)."""
+    """One configuration of a batch: sample period h (s), latency tau (s), Gamma scale (-), and
+    its effects (``None``: the system's, from the config; a Monte Carlo lane differs in the seed)."""
 
     h: float
     tau: float = 0.0
     gamma_scale: float = 1.0
+    effects: Effects | None = None
 
 
 @dataclass(frozen=True)
@@ -159,6 +284,8 @@ class SampledRun:
     metrics: Metrics
     h: float
     tau: float
+    #: {name: count} of :data:`FX_COUNTERS` (all 0 without effects)
+    counters: dict = field(default_factory=dict)
 
     def col(self, name: str) -> np.ndarray:
         return self.rec[: self.metrics.steps, REC_COLUMNS.index(name)]
@@ -207,6 +334,8 @@ class BatchResult:
     metrics: tuple[Metrics, ...]
     final: np.ndarray
     steps: np.ndarray
+    #: (L, 3) per-lane counts of :data:`FX_COUNTERS` (zeros for lanes without effects)
+    counters: np.ndarray | None = None
 
 
 class _LaneBuilder:
@@ -223,10 +352,32 @@ class _LaneBuilder:
         self._design: dict = {1.0: (sys.design, sys.Ginv)}
         self._c: dict = {}
         self._pc: dict = {}
+        self._apc: dict = {}
         st = np.zeros(NSTATE)
         st[0:2] = sys.cfg.adaptation.xm0
         st[2:5] = sys.cfg.adaptation.theta0
         self.st0 = st
+
+    def effects_of(self, lane: Lane) -> Effects:
+        return lane.effects if lane.effects is not None else self.sys.effects
+
+    def uses_fx(self, lane: Lane) -> bool:
+        """Does the lane run the effects lane? (Any effect, or a trace, even one of zeros.)"""
+        return self.effects_of(lane).any() or self.sys.trace is not None
+
+    def fx(self, lane: Lane):
+        """The effects lane's coefficients: (apc, Gamma table, z0, m_lo, m_hi, W, ec, keys)."""
+        fx = self.effects_of(lane)
+        tr = self.sys.trace
+        jmax = fx.jitter_max if tr is None or tr.jitter_s is None else float(np.max(tr.jitter_s, initial=0.0))
+        kp = (lane.h, lane.tau, fx.wa, fx.za, fx.d0, fx.d1, fx.w_d, fx.phase, jmax > 0.0)
+        if kp not in self._apc:
+            ap = augment(self.sys.plant, fx, self.sys.cfg.plant.x0)
+            apc, table = build_augmented(ap, lane.h, lane.tau, jmax > 0.0)
+            self._apc[kp] = (apc, table, ap.z0)
+        apc, table, z0 = self._apc[kp]
+        m_lo, m_hi, W = ring_slots(lane.h, lane.tau, jmax)
+        return apc, table, z0, m_lo, m_hi, W, effect_coefficients(fx, tr), stream_keys(fx.seed)
 
     def design(self, scale: float):
         if scale not in self._design:
@@ -296,11 +447,39 @@ def run_single(sys: System, h: float | None = None, tau: float | None = None, du
     if use and eref.shape[0] < N + 1:
         raise ValueError(f"eref must have N + 1 = {N + 1} rows, got {eref.shape[0]}")
     er = np.ascontiguousarray(eref, dtype=np.float64) if use else np.zeros((1, 2))
-    steps, div = _run_lane(c, st, pc, x, line, m, ck, cp, np.zeros(1), False, N, h, sys.design.P, Ginv,
-                           sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, er, use,
-                           acc, fin, rec, True)
+    cnt = np.zeros(len(FX_COUNTERS))
+    if builder.uses_fx(lane):
+        apc, table, z0, m_lo, m_hi, W, ec, keys = builder.fx(lane)
+        z = z0.copy()
+        ring, aps, ev, tmp, gst = _fx_state(W)
+        tj, tml, tal, tn = trace_arrays(sys.trace, N + 1)
+        steps, div = _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys, gst, tj, tml,
+                                  tal, tn, ck, cp, np.zeros(1), False, N, h, sys.design.P, Ginv, sys.absb,
+                                  sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, er, use, acc, fin,
+                                  cnt, rec, True)
+    else:
+        steps, div = _run_lane(c, st, pc, x, line, m, ck, cp, np.zeros(1), False, N, h, sys.design.P, Ginv,
+                               sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, er, use,
+                               acc, fin, rec, True)
+        n = int(steps)
+        rec[:n, 11:13] = rec[:n, 2:4]
+        rec[:n, 13] = 1.0
+        ua = np.zeros(n)  # u_{k-m-1} acts just before t_k (u_j = 0 for j < 0)
+        if n > m + 1:
+            ua[m + 1:] = rec[: n - m - 1, 9]
+        rec[:n, 14] = ua
     metrics = acc_finish(acc, fin[4:7], bool(div), int(steps), use)
-    return SampledRun(rec, metrics, h, tau)
+    return SampledRun(rec, metrics, h, tau, dict(zip(FX_COUNTERS, (int(v) for v in cnt))))
+
+
+def _fx_state(W: int, lanes: int | None = None):
+    """Zeroed state of effects lanes: ring (seq -1: empty), applied [u, seq, stale], scratch, chains."""
+    pre = () if lanes is None else (lanes,)
+    ring = np.zeros(pre + (W, 4))
+    ring[..., 3] = -1.0
+    aps = np.zeros(pre + (3,))
+    aps[..., 1] = -1.0
+    return ring, aps, np.zeros(pre + (W, 2)), np.zeros(pre + (3 * NZ_MAX,)), np.zeros(pre + (2,))
 
 
 def _balanced_order(cost: np.ndarray, n_threads: int) -> np.ndarray:
@@ -408,15 +587,48 @@ def run_batch(sys: System, lanes, duration: float | None = None,
     DIV = np.zeros(L, dtype=np.bool_)
     o = order
     acc_o, fin_o, steps_o, div_o = ACC[o], FIN[o], STEPS[o], DIV[o]
-    runner = _run_lanes_serial if (L == 1 or int(NN.sum()) + L < SERIAL_MAX_SAMPLES) else _run_lanes
-    runner(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
+    serial = L == 1 or int(NN.sum()) + L < SERIAL_MAX_SAMPLES
+    CNT = np.zeros((L, len(FX_COUNTERS)))
+    if any(builder.uses_fx(ln) for ln in lanes):
+        # every lane through the effects lane (a lane without effects gives the same numbers there)
+        fx = [builder.fx(ln) for ln in lanes]
+        W = max(f[5] for f in fx)
+        APC = np.stack([f[0] for f in fx])
+        tables: dict[int, int] = {}
+        for f in fx:
+            tables.setdefault(id(f[1]), len(tables))
+        by_id = {id(f[1]): f[1] for f in fx}
+        TABLES = np.zeros((len(tables), max(t.shape[0] for t in by_id.values()), (GAMMA_TERMS + 1) * NZ_MAX))
+        for tid, q in tables.items():
+            t = by_id[tid]
+            TABLES[q, : t.shape[0], : t.shape[1]] = t
+        TIDX = np.array([tables[id(f[1])] for f in fx], dtype=np.int64)
+        Z = np.zeros((L, NZ_MAX))
+        for i, f in enumerate(fx):
+            Z[i, : f[2].shape[0]] = f[2]
+        RING, APS, EV, TMP, GST = _fx_state(W, L)
+        MLO = np.array([f[3] for f in fx], dtype=np.int64)
+        MHI = np.array([f[4] for f in fx], dtype=np.int64)
+        EC = np.stack([f[6] for f in fx])
+        KEYS = np.stack([f[7] for f in fx])
+        tj, tml, tal, tn = trace_arrays(sys.trace, int(NN.max()) + 1)
+        z_o, ring_o, aps_o, cnt_o = Z[o], RING[o], APS[o], CNT[o]
+        runner = _run_lanes_fx_serial if serial else _run_lanes_fx
+        runner(C[o], ST[o], APC[o], TABLES, TIDX[o], z_o, ring_o, aps_o, EV[o], TMP[o], MLO[o], MHI[o], EC[o],
+               KEYS[o], GST[o], tj, tml, tal, tn, ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P, GINV[o],
+               sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o], acc_o, fin_o,
+               cnt_o, steps_o, div_o)
+        CNT[o] = cnt_o
+    else:
+        runner = _run_lanes_serial if serial else _run_lanes
+        runner(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
                GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o],
                acc_o, fin_o, steps_o, div_o)
     ACC[o], FIN[o], STEPS[o], DIV[o] = acc_o, fin_o, steps_o, div_o
     metrics = tuple(
         acc_finish(ACC[i], FIN[i, 4:7], bool(DIV[i]), int(STEPS[i]), REFIDX[i] >= 0) for i in range(L)
     )
-    return BatchResult(lanes, metrics, FIN, STEPS)
+    return BatchResult(lanes, metrics, FIN, STEPS, CNT.astype(np.int64))
 
 
 # --------------------------------------------------------------------------- one-step analysis

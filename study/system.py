@@ -9,7 +9,7 @@ nothing here imports the composition root.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from controller.command import SEED_MULTISINE, Command
 from controller.design import STRDesign
 from controller.kernel import DirectSTR
 from study.metrics import theta_star
+from plant_sim.effects import Effects, Trace, effects_from_config
 from plant_sim.exact import ExactPlant
 from plant_sim.plant import Plant
 from study.samples import UNTIL_STOPPED_N, n_samples, run_samples, until_stopped, window_samples
@@ -53,6 +54,10 @@ class System:
     command: Command
     theta_star: np.ndarray
     Ginv: np.ndarray
+    #: the network, sensor, actuator and plant effects (simulator side only)
+    effects: Effects = field(default_factory=Effects)
+    #: the ``network.trace`` file's columns, or None
+    trace: Trace | None = None
 
     @property
     def absb(self) -> float:
@@ -102,7 +107,13 @@ def build_system(cfg: Config, gamma_scale: float = 1.0) -> System:
     design = design_from_config(cfg, gamma_scale)
     plant = Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b)
     ts = theta_star(plant.a0, plant.a1, plant.b, cfg.reference_model.wn, cfg.reference_model.zeta)
-    return System(cfg, design, plant, command_from_config(cfg.command), ts, np.linalg.inv(design.Gamma))
+    trace = None
+    if cfg.network.trace:
+        from plant_sim.trace_file import read_trace
+
+        trace = read_trace(cfg.network.trace)
+    return System(cfg, design, plant, command_from_config(cfg.command), ts, np.linalg.inv(design.Gamma),
+                  effects_from_config(cfg), trace)
 
 
 def command_from_config(c) -> Command:

@@ -444,14 +444,17 @@ def test_validate_holds_a_config_built_in_code_to_the_same_types():
             validate(bad)
 
 
-def test_inf_is_allowed_for_the_duration_only():
-    """``simulation.duration = inf`` (run until stopped) is the one key in INF_ALLOWED;
-    NaN and -inf stay errors."""
-    assert C.INF_ALLOWED == frozenset({"simulation.duration"})
+def test_inf_is_allowed_for_the_duration_and_the_actuator_limits_only():
+    """``simulation.duration = inf`` (run until stopped) and the actuator's limits (none by
+    default) are the keys that take an infinity, each of one sign; NaN stays an error."""
+    assert C.INF_ALLOWED == frozenset({"simulation.duration", "actuator.u_max"})
+    assert C.NEG_INF_ALLOWED == frozenset({"actuator.u_min"})
     assert C._coerce(INF, float, "simulation.duration") == INF
-    for v in (NAN, -INF):
+    assert C._coerce(-INF, float, "actuator.u_min") == -INF
+    for key, v in (("simulation.duration", NAN), ("simulation.duration", -INF), ("actuator.u_max", -INF),
+                   ("actuator.u_min", INF), ("actuator.u_min", NAN)):
         with pytest.raises(ConfigError, match="must be a finite number"):
-            C._coerce(v, float, "simulation.duration")
+            C._coerce(v, float, key)
     with pytest.raises(ConfigError, match="simulation.tau must be a finite number"):
         C._coerce(INF, float, "simulation.tau")
 
