@@ -58,7 +58,7 @@ from bus.codec import (
 from bus.errors import CodecError
 from bus.transport import Channel, Received, Transport
 from controller.command import Command, command_value
-from controller.kernel import NSTATE, DirectSTR, kernel_step
+from controller.kernel import NSTATE, DirectSTR, kernel_hold, kernel_step
 from controller.ring import unroll
 
 __all__ = ["ControllerResult", "ControllerService", "FrameCounters", "END_COMPLETE", "END_PEER_LOST",
@@ -108,6 +108,8 @@ class ControllerResult:
     answered_duplicates: int = 0
     detect_ns: int = 0
     first: int = 0
+    #: samples without a measurement (lost on the bus: no update, nothing sent)
+    held: int = 0
 
 
 class ControllerService:
@@ -139,13 +141,20 @@ class ControllerService:
     until_stopped : bool
         A service run: a stop request (or the plant's END status 2) ends it as
         ``stopped``, its normal end.
+    accept_gaps : bool
+        The bus may lose measurements (``[network]`` loss in lockstep): a measurement
+        ahead of the next expected one means those between were lost, and they get the
+        no-measurement rule (no update, the model advances, nothing sent) instead of
+        being refused as ``out_of_order``. The controller learns nothing else of the loss.
     """
 
     def __init__(self, kernel: DirectSTR, command: Command, transport: Transport, run_tag: int,
                  n_samples: int, peer_timeout_s: float = 2.0, startup_timeout_s: float = 60.0,
                  linger_s: float | None = None, x_bound: float = math.inf,
-                 theta_bound: float = math.inf, window: int | None = None, until_stopped: bool = False) -> None:
+                 theta_bound: float = math.inf, window: int | None = None, until_stopped: bool = False,
+                 accept_gaps: bool = False) -> None:
         self.kernel = kernel
+        self.accept_gaps = bool(accept_gaps)
         self.kind, self.params = command.compile()
         self.transport = transport
         self.run_tag = int(run_tag)
@@ -189,6 +198,7 @@ class ControllerService:
         self.detect_ns = 0
         self.counters = FrameCounters()
         self._answered = False  # an actuation is cached in self._act
+        self.held = 0  # samples without a measurement (accept_gaps)
         self._overflow_at = -1  # sample at which an overflowed gain update shows
         self._rows_end = 0  # one past the newest sample written to the arrays
 
@@ -238,6 +248,8 @@ class ControllerService:
             if rx.channel is not Channel.END:
                 self.counters.add("wrong_channel")
                 return False
+            if msg.status == END_COMPLETE and self.accept_gaps and self.k_next <= self.N < msg.seq:
+                self._hold(self.k_next, self.N + 1)  # the last measurements were lost
             if msg.status != END_COMPLETE:
                 name = END_STATUS_NAMES.get(msg.status)
                 if msg.status == END_INTERRUPTED:
@@ -261,6 +273,14 @@ class ControllerService:
             return False
         k = msg.seq
         k_next = self.k_next
+        if k > k_next and self.accept_gaps and k <= self.N:
+            # measurements k_next..k-1 were lost on the way (the plant, the time master, has
+            # moved on): no update for them, the model advances, nothing is sent (DESIGN, effects)
+            if msg.t != k * self.h:
+                self.counters.add("inconsistent")
+                return False
+            self._hold(k_next, k)
+            k_next = k
         if k == k_next and k <= self.N:
             t = k * self.h
             if msg.t != t:
@@ -335,10 +355,33 @@ class ControllerService:
             self.counters.add("out_of_order")
         return False
 
+    def _hold(self, j0: int, j1: int) -> None:
+        """Samples j0..j1-1 had no measurement: record them (u = 0, x = NaN: nothing was
+        measured or sent) and advance the reference model over them."""
+        st = self.kernel.state
+        for j in range(j0, j1):
+            i = j % self.W
+            r = command_value(self.kind, self.params, j * self.h)
+            self.r[i] = r
+            self.xm[i, 0] = st[0]
+            self.xm[i, 1] = st[1]
+            self.theta[i, 0] = st[2]
+            self.theta[i, 1] = st[3]
+            self.theta[i, 2] = st[4]
+            self.u[i] = 0.0
+            self.x[i, 0] = math.nan
+            self.x[i, 1] = math.nan
+            kernel_hold(self.kernel.coef, st, r)
+            self.held += 1
+        self._rows_end = j1
+        self.k_next = j1
+        self._answered = False
+
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel the loop calls, on copies, before
         the service is announced ready: no lazily compiled code may run inside the loop."""
         kernel_step(self.kernel.coef, self.kernel.state.copy(), 0.0, 0.0, command_value(self.kind, self.params, 0.0))
+        kernel_hold(self.kernel.coef, self.kernel.state.copy(), 0.0)
 
     def run(self) -> ControllerResult:
         """Serve measurements until the plant's END, a fault, or a stop request."""
@@ -385,4 +428,4 @@ class ControllerService:
         arrays = [unroll(a, end)[0] for a in (self.r, self.xm, self.theta, self.u, self.x, self.meas_send_ns,
                                                self.meas_recv_ns, self.act_send_ns, self.step_ns)]
         return ControllerResult(self.status, self.k_next, *arrays, dict(self.counters), self.message,
-                                self.dup_answers, self.detect_ns, unroll(self.r, end)[1])
+                                self.dup_answers, self.detect_ns, unroll(self.r, end)[1], self.held)

@@ -226,7 +226,14 @@ def make_plant_service(cfg, transport, run_id):
                              run_tag_for(run_id), run_samples(cfg), timeout_periods=cfg.run.timeout_periods,
                              startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action,
                              x_bound=cfg.limits.x_bound, **_window(cfg))
-    return PlantService(sys_.exact_plant(), transport, run_tag_for(run_id), run_samples(cfg),
+    if sys_.effects.any() or sys_.trace is not None:
+        from plant_sim.augmented import EffectPlant
+
+        s = cfg.simulation
+        plant = EffectPlant(sys_.plant, sys_.effects, sys_.trace, s.h, s.tau, cfg.plant.x0, run_samples(cfg) + 1)
+    else:
+        plant = sys_.exact_plant()
+    return PlantService(plant, transport, run_tag_for(run_id), run_samples(cfg),
                         peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
                         retransmit_s=cfg.run.retransmit_s, loss_action=cfg.run.loss_action,
                         x_bound=cfg.limits.x_bound, **_window(cfg))
@@ -252,7 +259,21 @@ def make_controller_service(cfg, transport, run_id):
     return ControllerService(kernel, command_from_config(cfg.command), transport, run_tag_for(run_id),
                              run_samples(cfg),
                              peer_timeout_s=cfg.run.peer_timeout_s, startup_timeout_s=cfg.run.startup_timeout_s,
-                             x_bound=cfg.limits.x_bound, theta_bound=cfg.limits.theta_bound, **_window(cfg))
+                             x_bound=cfg.limits.x_bound, theta_bound=cfg.limits.theta_bound,
+                             accept_gaps=measurements_may_be_lost(cfg), **_window(cfg))
+
+
+def measurements_may_be_lost(cfg) -> bool:
+    """Does the run's ``[network]`` lose measurements (a loss model, or a trace with a
+    ``meas_lost`` column)? The controller is told that much, and nothing else of the loss."""
+    ml = cfg.network.meas_loss
+    if ml.p > 0.0 or ml.p_gb > 0.0:
+        return True
+    if cfg.network.trace:
+        from plant_sim.trace_file import read_trace
+
+        return read_trace(cfg.network.trace).meas_lost is not None
+    return False
 
 
 SUBSCRIPTIONS = {

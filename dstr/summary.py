@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from dstr.config import Config
     from dstr.launcher import RunOutcome
 
-__all__ = ["outcome_json", "summary_text", "log_status_lines", "realtime_report", "window_line"]
+__all__ = ["outcome_json", "effects_counts", "summary_text", "log_status_lines", "realtime_report", "window_line"]
 
 
 def window_line(window: list | None, cfg, logged: bool = True) -> list[str]:
@@ -54,6 +54,7 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
         "first_failure": o.first_failure,
         "messages": o.messages,
         "counters": o.counters,
+        "effects": effects_counts(o),
         "log": o.log,
         "log_complete": o.log_complete,
         "log_missing": o.log_missing,
@@ -62,6 +63,16 @@ def outcome_json(o: RunOutcome, sys_) -> dict:
         "duration": None if service else sys_.cfg.simulation.duration,  # JSON has no inf
         **extra,
     }
+
+
+def effects_counts(o: RunOutcome) -> dict:
+    """What the simulated effects did in a lockstep run: the plant's counts (measurements and
+    actuations lost, stale arrivals dropped) and the samples the controller held; {} without
+    effects."""
+    fx = (o.plant or {}).get("effects") or {}
+    if not fx:
+        return {}
+    return {**fx, "held": int((o.controller or {}).get("held", 0))}
 
 
 def summary_text(o: RunOutcome, sys_) -> str:
@@ -91,6 +102,11 @@ def summary_text(o: RunOutcome, sys_) -> str:
             lines.append(f"  {role:<10} " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
     else:
         lines.append("Frames rejected/ignored: none")
+    fx = effects_counts(o)
+    if fx:
+        lines.append(f"Simulated effects: measurements lost {fx['meas_lost']} (the controller held "
+                     f"{fx['held']} samples without an update), actuations lost {fx['act_lost']}, stale "
+                     f"arrivals dropped {fx['stale']}")
     if o.recorder and o.recorder.get("rejected"):
         lines.append("Recorder: rejected frames logged to /dstr/rejected: "
                      + ", ".join(f"{k} {v}" for k, v in sorted(o.recorder["rejected"].items())))

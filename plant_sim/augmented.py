@@ -35,7 +35,7 @@ from numba import njit
 from scipy.linalg import expm
 
 from controller.zoh import zoh, zoh_delayed
-from plant_sim.effects import Effects, actuate
+from plant_sim.effects import EC_AL, EC_ML, EC_TAL, EC_TML, Effects, actuate, draw_jitter, draw_lost
 from plant_sim.exact import split_delay
 from plant_sim.plant import Plant
 
@@ -306,3 +306,124 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
     aps[0] = cur
     for i in range(n):
         z[i] = tmp[i]
+
+
+class EffectPlant:
+    """The plant with its effects, one sample at a time: the plant simulator's side of
+    :func:`study.sampled._run_lane_fx`, with the same compiled functions in the same order.
+
+    Per sample k: :meth:`begin` (the loss draws of k; True: measurement k is lost), then
+    :meth:`measure` (what the plant publishes) and :meth:`step` with actuation k, or
+    :meth:`skip` when measurement k was lost. Loop-safe after construction.
+
+    Parameters
+    ----------
+    plant : Plant
+    fx : Effects
+    trace : Trace or None
+        Columns that replace the seeded draws (at least ``n`` rows).
+    h, tau : float
+        Sample period and latency (s).
+    x0 : sequence of 2 floats
+    n : int
+        Samples the run may take (N + 1).
+    """
+
+    def __init__(self, plant: Plant, fx: Effects, trace, h: float, tau: float, x0, n: int) -> None:
+        from plant_sim.effects import effect_coefficients, stream_keys, trace_arrays
+
+        self.plant = plant
+        self.fx = fx
+        self.h = float(h)
+        self.tau = float(tau)
+        jmax = fx.jitter_max
+        if trace is not None and trace.jitter_s is not None:
+            jmax = float(np.max(trace.jitter_s, initial=0.0))
+        ap = augment(plant, fx, x0)
+        self.apc, self.table = build_augmented(ap, self.h, self.tau, jmax > 0.0)
+        self.m_lo, self.m_hi, W = ring_slots(self.h, self.tau, jmax)
+        self.ec = effect_coefficients(fx, trace)
+        self.keys = stream_keys(fx.seed)
+        self.tj, self.tml, self.tal, self.tn = trace_arrays(trace, n)
+        self._z0 = ap.z0.copy()
+        self.z = ap.z0.copy()
+        self.x = self.z[0:2]  # a view: ExactPlant's attribute
+        self.ring = np.zeros((W, 4))
+        self.aps = np.zeros(3)
+        self.ev = np.zeros((W, 2))
+        self.tmp = np.zeros(3 * NZ_MAX)
+        self.gst = np.zeros(2)
+        self.flags = np.zeros(2, dtype=np.bool_)
+        self.k = 0
+        self.meas_lost = 0
+        self.act_lost = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.z[:] = self._z0
+        self.ring[:] = 0.0
+        self.ring[:, 3] = -1.0
+        self.aps[:] = (0.0, -1.0, 0.0)
+        self.gst[:] = 0.0
+        self.k = 0
+        self.meas_lost = 0
+        self.act_lost = 0
+        self._a_lost = False
+        self._jit = 0.0
+
+    def begin(self, k: int) -> bool:
+        """Draw sample k's effects (call for k = 0, 1, ... in order); True if measurement k is lost."""
+        m_lost, self._a_lost, self._jit = _begin(self.ec, self.keys, self.tml, self.tal, self.tj, k, self.gst)
+        if m_lost:
+            self.meas_lost += 1
+        return m_lost
+
+    def measure(self, k: int) -> tuple[float, float]:
+        """The measurement the plant publishes at sample k (noise, then quantum)."""
+        from plant_sim.effects import sense
+
+        return sense(self.ec, self.keys, self.tn, k, self.z[0], self.z[1])
+
+    def step(self, u_k: float) -> None:
+        """Actuation k arrived at the plant: schedule it (unless sample k's draw lost it) and
+        integrate interval k."""
+        if self._a_lost:
+            self.act_lost += 1
+        else:
+            schedule(self.apc, self.ec, self.ring, self.k, u_k, self._jit)
+        self.skip()
+
+    def skip(self) -> None:
+        """Integrate interval k with no actuation k (measurement k was lost)."""
+        advance(self.apc, self.table, self.z, self.ring, self.aps, self.k, self.m_lo, self.m_hi, self.ev, self.tmp)
+        self.k += 1
+
+    def applied(self) -> float:
+        """The input acting on the plant just before the current sample (after the actuator)."""
+        return float(self.aps[0])
+
+    @property
+    def stale(self) -> int:
+        return int(self.aps[2])
+
+    def counters(self) -> dict:
+        """Effects counted so far: measurements and actuations lost, stale arrivals dropped."""
+        return {"meas_lost": self.meas_lost, "act_lost": self.act_lost, "stale": self.stale}
+
+    def warm_up(self) -> None:
+        """Run every compiled function once on copies (compiles or loads them)."""
+        z, ring, aps, gst = self.z.copy(), self.ring.copy(), self.aps.copy(), self.gst.copy()
+        _begin(self.ec, self.keys, self.tml, self.tal, self.tj, 0, gst)
+        self.measure(0)
+        schedule(self.apc, self.ec, ring, 0, 0.0, 0.0)
+        advance(self.apc, self.table, z, ring, aps, 0, self.m_lo, self.m_hi, self.ev.copy(), self.tmp.copy())
+
+
+@njit(cache=True, nogil=True)
+def _begin(ec, keys, tml, tal, tj, k, gst):
+    m_lost = draw_lost(ec, EC_ML, EC_TML, keys[1], tml, k, gst, 0)
+    a_lost = draw_lost(ec, EC_AL, EC_TAL, keys[2], tal, k, gst, 1)
+    return m_lost, a_lost, draw_jitter(ec, keys, tj, k)
+
+
+__all__ += ["EffectPlant"]

@@ -142,3 +142,16 @@ class ExactPlant:
     def applied(self) -> float:
         """Input acting just before the current sample."""
         return applied_input(self.line, self.k, self.m)
+
+    def begin(self, k: int) -> bool:
+        """Sample k's effects: this plant has none, so measurement k is never lost
+        (:class:`plant_sim.augmented.EffectPlant` has the same interface)."""
+        return False
+
+    def measure(self, k: int) -> tuple[float, float]:
+        """The measurement published at sample k: the state itself."""
+        return float(self.x[0]), float(self.x[1])
+
+    def counters(self) -> dict:
+        """Effects counted: none."""
+        return {}

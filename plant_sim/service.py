@@ -40,7 +40,7 @@ from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, End, decode, pa
 from bus.errors import CodecError
 from bus.transport import Channel, Transport
 from controller.ring import unroll
-from plant_sim.exact import ExactPlant
+from plant_sim.exact import ExactPlant  # or plant_sim.augmented.EffectPlant: the same interface
 
 __all__ = ["PlantResult", "PlantService", "END_COMPLETE", "END_PEER_LOST", "END_INTERRUPTED", "END_DIVERGED"]
 
@@ -78,6 +78,9 @@ class PlantResult:
     detect_ns: int = 0
     meas_sent: int = 0
     first: int = 0
+    #: effects counted by the plant (:class:`plant_sim.augmented.EffectPlant`): measurements
+    #: and actuations the injector lost, stale arrivals dropped; empty without effects
+    effects: dict = field(default_factory=dict)
 
 
 class PlantService:
@@ -219,10 +222,20 @@ class PlantService:
                 end_code = END_DIVERGED
                 break
             t = k * self.h
+            if p.begin(k):
+                # measurement k is lost (the injector's decision): nothing is sent, nothing
+                # awaited; the controller sees the gap and holds (DESIGN, effects)
+                self.u[i] = 0.0
+                meas_sent = k + 1
+                steps = k + 1
+                if k < self.N:
+                    p.skip()
+                continue
+            y1, y2 = p.measure(k)
             send_ns = time.time_ns()
             self.meas_send_ns[i] = send_ns
             meas_sent = k + 1
-            pack_measurement_into(self._meas, 0, self.run_tag, k, send_ns, t, x1, x2, p.applied())
+            pack_measurement_into(self._meas, 0, self.run_tag, k, send_ns, t, y1, y2, p.applied())
             tr.send(Channel.MEAS, self._meas)
             if t_start is None:
                 t_start = time.perf_counter()
@@ -287,4 +300,4 @@ class PlantService:
         ms, _ = unroll(self.meas_send_ns, rows_end)
         ar, _ = unroll(self.act_recv_ns, rows_end)
         return PlantResult(status, steps, x, u, ms, ar, wall, retx, dict(self.counters), message, safe,
-                           self.detect_ns, meas_sent, first)
+                           self.detect_ns, meas_sent, first, p.counters())

@@ -120,3 +120,47 @@ def test_socketcan_config_runs_where_vcan0_exists():
     assert o.status == "complete", o.messages
     ref = run_single(build_system(cfg))
     assert np.array_equal(o.x, ref.x) and np.array_equal(o.u, ref.u)
+
+
+#: every effect at once (tests/test_effects.py checks each against solve_ivp in process)
+EFFECTS_ON = {
+    "network": {"seed": 5, "jitter": "uniform", "jitter_max": 0.0015, "meas_loss": {"p": 0.05},
+                "act_loss": {"p_gb": 0.05, "p_bg": 0.3, "loss_bad": 0.7}},
+    "sensor": {"noise_sigma": [0.002, 0.004], "quantum": [0.001, 0.001]},
+    "actuator": {"quantum": 0.01, "u_min": -3.0, "u_max": 3.0},
+    "disturbance": {"d0": 0.1, "d1": 0.3, "w_d": 2.5, "phase": 0.4},
+    "plant": {"actuator_dynamics": {"wa": 15.0, "za": 0.6}},
+}
+
+
+def effects_cfg(seed_cfg, **over):
+    """The seed config with :data:`EFFECTS_ON` (2 s, tau = 1.3 ms), as a TOML file would give it."""
+    from dstr.config import config_from_dict, config_to_dict, validate
+
+    d = config_to_dict(seed_cfg)
+    for section, values in EFFECTS_ON.items():
+        for k, v in values.items():
+            if isinstance(v, dict):
+                d[section][k].update(v)
+            else:
+                d[section][k] = v
+    d["simulation"].update(duration=2.0, tau=0.0013)
+    cfg = config_from_dict(d)
+    validate(cfg)
+    return with_overrides(cfg, **over)
+
+
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transport):
+    cfg = effects_cfg(seed_cfg, transport=transport)
+    ref = run_single(build_system(cfg))
+    o = run(cfg, record=False)
+    assert o.status == "complete", (o.status, o.messages)
+    assert o.steps == ref.metrics.steps == 2001
+    for name, a, b in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta), ("xm", o.xm, ref.xm),
+                       ("r", o.r, ref.col("r"))):
+        assert np.array_equal(a, b), (name, np.argwhere(a != b)[:3])
+    # the plant counted what the in-process run counted; the controller held each lost sample
+    assert o.plant["effects"] == ref.counters and min(ref.counters.values()) > 0, (o.plant["effects"], ref.counters)
+    assert o.controller["held"] == ref.counters["meas_lost"]
+    assert not o.counters, o.counters  # no frame was refused: the gaps are the injector's, not the bus's
