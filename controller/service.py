@@ -357,7 +357,8 @@ class ControllerService:
 
     def _hold(self, j0: int, j1: int) -> None:
         """Samples j0..j1-1 had no measurement: record them (u = 0, x = NaN: nothing was
-        measured or sent) and advance the reference model over them."""
+        measured, no actuation sent), publish their telemetry, and advance the reference
+        model over them."""
         st = self.kernel.state
         for j in range(j0, j1):
             i = j % self.W
@@ -371,6 +372,9 @@ class ControllerService:
             self.u[i] = 0.0
             self.x[i, 0] = math.nan
             self.x[i, 1] = math.nan
+            # no actuation, but the telemetry of sample j: the log keeps the gains' whole path
+            pack_telemetry_into(self._tele, 0, self.run_tag, j, time.time_ns(), r, st[0], st[1], st[2], st[3], st[4])
+            self.transport.send(Channel.TELE, self._tele)
             kernel_hold(self.kernel.coef, st, r)
             self.held += 1
         self._rows_end = j1

@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--out", default=None, help="result JSON path")
         if name == "record":
             q.add_argument("--log", required=True)
+            q.add_argument("--effects", default=None,
+                           help="the run's realised effects (CSV written by the launcher), attached to the log")
 
     rp = sub.add_parser("report", help="summarise an MCAP log")
     rp.add_argument("log")

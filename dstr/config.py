@@ -866,6 +866,10 @@ def _validate_effects(cfg: Config) -> None:
         _validate_trace(cfg)
     network_on = (nw.jitter != "none" or nw.trace != "" or nw.meas_loss.p > 0.0 or nw.meas_loss.p_gb > 0.0
                   or nw.act_loss.p > 0.0 or nw.act_loss.p_gb > 0.0)
+    loses = (nw.meas_loss.p > 0.0 or nw.meas_loss.p_gb > 0.0 or nw.act_loss.p > 0.0 or nw.act_loss.p_gb > 0.0)
+    if loses and math.isinf(s.duration):
+        raise ConfigError("[network] loss needs a finite simulation.duration: the log accounts for every lost "
+                          "frame (its realised effects, one row per sample), which a run until stopped has no end for")
     if cfg.run.mode == "realtime" and network_on:
         raise ConfigError("run.mode = 'realtime' runs on the real bus, whose jitter and loss are the real ones: "
                           "[network] jitter, loss and trace are for lockstep and in-process runs (remove them, "

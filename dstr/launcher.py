@@ -222,12 +222,27 @@ def summarise(sys_, plant: dict | None, ctrl: dict | None) -> tuple[Metrics | No
                "metrics_window": [k0, n - 1]}
 
 
-def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path, log: str | None) -> list[str]:
+def _child_cmd(role: str, cfg_path: Path, run_id: str, plan_json: str, out: Path, log: str | None,
+               effects: Path | None = None) -> list[str]:
     """The ``dstr`` arguments of a role's process (``dstr plant|controller|record ...``)."""
     cmd = [role, "--config", str(cfg_path), "--run-id", run_id, "--endpoints", plan_json, "--out", str(out)]
     if log is not None:
         cmd += ["--log", log]
+    if effects is not None:
+        cmd += ["--effects", str(effects)]
     return cmd
+
+
+def write_effects(sys_, path: Path) -> Path | None:
+    """Realise a finite run's effects (every sample's jitter, losses and noise, by the draws the
+    plant simulator makes) into a trace file for the log; None for a run without effects."""
+    if not (sys_.effects.any() or sys_.trace is not None) or sys_.N is None:
+        return None
+    from plant_sim.effects import realise
+    from plant_sim.trace_file import write_trace
+
+    write_trace(path, realise(sys_.effects, sys_.N + 1, sys_.trace))
+    return path
 
 
 def _wait_file(path: Path, proc: Child | subprocess.Popen, timeout: float) -> bool:
@@ -355,15 +370,18 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
         plan_json = dump_plan(plan)
         if on_plan is not None:
             on_plan(run_id, plan)
+        effects_path = None
         if record:
             log_path = check_log_path(log or str(Path(cfg.run.log_dir) / f"{run_id}.mcap"))
+            effects_path = write_effects(sys_, run_dir / "effects.csv")
         order = (["record"] if record else []) + ["controller", "plant"]
         zyg = shared_zygote(cfg.run.startup_timeout_s, cfg.run.mode) if cfg.run.mode == "lockstep" else None
         for role in order:
             out = run_dir / f"{role}.npz"
             err = open(run_dir / f"{role}.err", "w")
             files[role] = err
-            argv = _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None)
+            argv = _child_cmd(role, cfg_path, run_id, plan_json, out, log_path if role == "record" else None,
+                              effects_path if role == "record" else None)
             with _signals_deferred():
                 if zyg is not None:
                     procs[role] = zyg.spawn(argv, err.name, name=f"dstr {role}")
@@ -480,6 +498,8 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
         if d.get("message"):
             out["messages"][role] = d["message"]
         out["counters"][role] = d.get("counters") or {}
+        if d.get("effects"):
+            out.setdefault("effects", {})[role] = d["effects"]
         sent.update(sent_frames(role, d))
     if sent:
         out["expected"] = sent
@@ -594,6 +614,10 @@ def sent_frames(role: str, res: dict) -> dict:
         return [[0, int(n) - 1]] if int(n) > 0 else []
 
     if role == "plant":
+        if (res.get("effects") or {}).get("meas_lost"):
+            # the injector lost some: not sent (a run that loses measurements is finite, so the
+            # arrays hold every sample)
+            return {"meas": ranges_of(np.flatnonzero(np.asarray(res["meas_send_ns"]) != 0))}
         if "meas_sent" in res:  # measurements 0..meas_sent - 1, in order
             return {"meas": upto(res["meas_sent"])}
         if "meas_send_ns" in res:
@@ -601,6 +625,9 @@ def sent_frames(role: str, res: dict) -> dict:
     if role == "controller":
         if "act_send_ns" in res:  # lockstep: actuation and telemetry k for k = 0..steps - 1
             r = upto(res["steps"]) if "first" in res else ranges_of(np.flatnonzero(np.asarray(res["act_send_ns"]) != 0))
+            if res.get("held"):
+                # no actuation for a sample whose measurement was lost; its telemetry goes out
+                return {"act": ranges_of(np.flatnonzero(np.asarray(res["act_send_ns"]) != 0)), "tele": r}
             return {"act": r, "tele": r}
         if "ran" in res:  # real time: one of each per cycle that ran (seq = cycle)
             r = [[int(a), int(b)] for a, b in res["ran"]]

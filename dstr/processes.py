@@ -336,7 +336,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         from recording.recorder import run_recorder
 
         return run_recorder(cfg, config_to_dict(cfg), plan["record"], args.run_id, args.log, args.out,
-                            on_loop_end=ignore_stop_signals)
+                            on_loop_end=ignore_stop_signals, effects=getattr(args, "effects", None))
     # only the lockstep plant spins: one busy-polling side removes the round trip's wake-up,
     # two would starve the transports' threads on a 2-CPU host
     wait = lockstep_wait(cfg) if role == "plant" and cfg.run.mode == "lockstep" else "block"

@@ -16,19 +16,30 @@ controller and the recorder on one host are comparable:
   received the measurement) and ``step_ns`` (kernel compute time).
 
 Metadata records: ``dstr.config`` (the effective config as JSON),
-``dstr.run`` (run id, transport, clock) and ``dstr.versions``.
+``dstr.run`` (run id, transport, clock) and ``dstr.versions``. A run with
+simulated effects also has the attachment :data:`EFFECTS_ATTACHMENT`, its
+realised effects per sample.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import platform
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DiskError", "FLUSH_DELAY_ENV", "TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions"]
+__all__ = ["DiskError", "FLUSH_DELAY_ENV", "TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions",
+           "EFFECTS_ATTACHMENT"]
+
+#: The attachment that holds a run's realised effects: the CSV of plant_sim.trace_file, one
+#: row per sample k = 0..N (jitter_s, meas_lost, act_lost, noise_x1, noise_x2), written by
+#: the launcher before the run and consumed by the plant's draws' twin in report and replay.
+EFFECTS_ATTACHMENT = "dstr.effects.csv"
 
 TOPICS = {
     "meas": "/dstr/measurement",
@@ -192,6 +203,13 @@ class LogWriter:
         """Write a metadata record (values become strings)."""
         with self._io:
             self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+            self._f.flush()
+
+    def attachment(self, name: str, media_type: str, data: bytes) -> None:
+        """Write an attachment record (the realised effects: :data:`EFFECTS_ATTACHMENT`)."""
+        with self._io:
+            now = time.time_ns()
+            self._w.add_attachment(now, now, name, media_type, data)
             self._f.flush()
 
     def write(self, key: str, body: dict, log_time: int, publish_time: int, seq: int) -> None:
@@ -362,6 +380,26 @@ class LogData:
     metadata: dict
     complete: bool
     error: str = ""
+    #: attachments by name (bytes): :data:`EFFECTS_ATTACHMENT` holds a run's realised effects
+    attachments: dict = field(default_factory=dict)
+
+    @property
+    def effects(self) -> dict | None:
+        """The realised effects of the run, {column: list of float} per sample k
+        (:mod:`plant_sim.trace_file`'s columns), or None for a run without effects."""
+        data = self.attachments.get(EFFECTS_ATTACHMENT)
+        if data is None:
+            return None
+        rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
+        head = rows[0]
+        return {c: [float(r[j]) for r in rows[1:]] for j, c in enumerate(head)}
+
+    def lost_measurements(self) -> set[int]:
+        """Samples whose measurement the simulated network lost (none were sent)."""
+        fx = self.effects
+        if not fx or "meas_lost" not in fx:
+            return set()
+        return {k for k, v in enumerate(fx["meas_lost"]) if v != 0.0}
 
     @property
     def config(self) -> dict | None:
@@ -404,7 +442,7 @@ def read_log(path) -> LogData:
         The ``.mcap`` file.
     """
     from mcap.records import Channel as McChannel
-    from mcap.records import Footer, Message, Metadata
+    from mcap.records import Attachment, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
@@ -415,6 +453,7 @@ def read_log(path) -> LogData:
     msgs: dict = {k: [] for k in TOPICS}
     times: dict = {k: [] for k in TOPICS}
     meta: dict = {}
+    attach: dict = {}
     complete = False
     err = ""
     with open(path, "rb") as f:
@@ -430,11 +469,13 @@ def read_log(path) -> LogData:
                         times[key].append(rec.log_time)
                 elif isinstance(rec, Metadata):
                     meta[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Attachment):
+                    attach[rec.name] = bytes(rec.data)
                 elif isinstance(rec, Footer):
                     complete = True
         except Exception as exc:  # truncated tail: keep everything read so far
             err = f"{type(exc).__name__}: {exc}"
-    return LogData(msgs, {k: np.array(v, dtype=np.int64) for k, v in times.items()}, meta, complete, err)
+    return LogData(msgs, {k: np.array(v, dtype=np.int64) for k, v in times.items()}, meta, complete, err, attach)
 
 
 @dataclass
@@ -456,6 +497,9 @@ class LogArrays:
     act_log_ns: np.ndarray
     duplicates: dict = field(default_factory=dict)
     missing: dict = field(default_factory=dict)
+    #: (n,) True where the simulated network lost the measurement: nothing was measured or
+    #: sent (x is NaN, u is 0, ``meas`` and ``act`` hold None there)
+    lost: np.ndarray | None = None
 
 
 def log_arrays(L: LogData) -> LogArrays:
@@ -467,26 +511,33 @@ def log_arrays(L: LogData) -> LogArrays:
         per[key] = first
         dups[key] = d
         missing[key] = mi
+    lost = L.lost_measurements()
+    if lost:
+        # a lost measurement was never sent, and neither was its actuation: not missing
+        for key in ("meas", "act"):
+            missing[key] = [k for k in missing[key] if k not in lost]
     n = 0
-    while n in per["meas"] and n in per["act"] and n in per["tele"]:
+    while n in per["tele"] and ((n in per["meas"] and n in per["act"]) or n in lost):
         n += 1
-    meas = [per["meas"][k] for k in range(n)]
-    act = [per["act"][k] for k in range(n)]
+    meas = [per["meas"].get(k) for k in range(n)]
+    act = [per["act"].get(k) for k in range(n)]
     tele = [per["tele"][k] for k in range(n)]
     # log_time of the first copy of each actuation
     times = {}
     for m, t in zip(L.messages["act"], L.log_times["act"]):
         times.setdefault(m["seq"], int(t))
+    nan = float("nan")
     return LogArrays(
         n=n,
-        x=np.array([[m["x1"], m["x2"]] for m in meas], dtype=float).reshape(n, 2),
-        u=np.array([m["u"] for m in act], dtype=float),
+        x=np.array([[m["x1"], m["x2"]] if m else [nan, nan] for m in meas], dtype=float).reshape(n, 2),
+        u=np.array([m["u"] if m else 0.0 for m in act], dtype=float),
         r=np.array([m["r"] for m in tele], dtype=float),
         xm=np.array([[m["xm1"], m["xm2"]] for m in tele], dtype=float).reshape(n, 2),
         theta=np.array([[m["theta1"], m["theta2"], m["theta_r"]] for m in tele], dtype=float).reshape(n, 3),
         meas=meas, act=act, tele=tele,
-        act_log_ns=np.array([times[k] for k in range(n)], dtype=np.int64),
+        act_log_ns=np.array([times.get(k, 0) for k in range(n)], dtype=np.int64),
         duplicates=dups, missing=missing,
+        lost=np.array([k in lost for k in range(n)], dtype=bool),
     )
 
 

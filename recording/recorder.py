@@ -40,7 +40,7 @@ from pathlib import Path
 from bus.codec import Actuation, End, Measurement, Telemetry, decode, run_tag_for
 from bus.errors import CodecError
 from bus.transport import Channel, open_transport
-from recording.mcaplog import DiskError, LogWriter, versions
+from recording.mcaplog import EFFECTS_ATTACHMENT, DiskError, LogWriter, versions
 from recording.results import load_result, save_result_dict
 from recording.seqranges import SeqRanges, count_in, missing_ranges
 
@@ -76,7 +76,7 @@ def frame_json(msg, h: float) -> tuple[str, bytes]:
 
 
 def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out: str | None,
-                 flush_s: float = 0.05, on_loop_end=None) -> int:
+                 flush_s: float = 0.05, on_loop_end=None, effects: str | None = None) -> int:
     """Record every frame of run ``run_id`` into ``log_path`` until stopped or idle.
 
     Parameters
@@ -95,6 +95,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     on_loop_end : callable, optional
         Called once the recording loop has ended, before the file is finalised
         (the process shell makes late stop signals harmless there).
+    effects : str, optional
+        The run's realised effects (CSV), stored as the attachment
+        :data:`recording.mcaplog.EFFECTS_ATTACHMENT`.
 
     Returns
     -------
@@ -139,6 +142,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                                 "clock": "time.time_ns(): CLOCK_REALTIME, ns since the Unix epoch",
                                 "started_ns": str(time.time_ns())})
         w.metadata("dstr.versions", versions())
+        if effects:
+            w.attachment(EFFECTS_ATTACHMENT, "text/csv", Path(effects).read_bytes())
         from bus.settings import ZenohSettings
 
         cap = int(os.environ.get(QUEUE_FRAMES_ENV, "0") or 0) or RECORDER_QUEUE_FRAMES

@@ -2,14 +2,16 @@
 
 The controller kernel is rebuilt from the logged config (design quantities
 only), r_k is re-evaluated at t_k = k h, and every logged gain, model state
-and actuation must equal the replayed one exactly (float64 ==). The first
-mismatch is printed and the exit status is 1.
+and actuation must equal the replayed one exactly (float64 ==). A sample whose
+measurement the simulated network lost (the log's realised effects) gets the
+controller's no-measurement rule. The first mismatch is printed and the exit
+status is 1.
 """
 
 from __future__ import annotations
 
 from controller.command import command_value
-from controller.kernel import DirectSTR, kernel_step
+from controller.kernel import DirectSTR, kernel_hold, kernel_step
 from recording.mcaplog import LogData, log_arrays
 from study.system import build_system, command_from_config, design_from_config
 
@@ -41,6 +43,11 @@ def replay_log(L: LogData, cfg) -> dict:
             if tele[nm] != st[i]:
                 return {"ok": False, "samples": k,
                         "mismatch": {"seq": k, "field": nm, "logged": tele[nm], "replayed": float(st[i])}}
+        if meas is None:
+            # the simulated network lost measurement k (the log's realised effects say so): no
+            # update and no actuation, the model advances
+            kernel_hold(k_.coef, st, r)
+            continue
         u = kernel_step(k_.coef, st, meas["x1"], meas["x2"], r)
         if act["u"] != u:
             return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "u", "logged": act["u"], "replayed": u}}

@@ -24,22 +24,39 @@ def latency_stats(ns: np.ndarray) -> dict:
             "max_s": float(v.max())}
 
 
+def _timing(a: LogArrays) -> dict:
+    """The per-sample timestamps (ns) of the samples with both a measurement and an actuation
+    (a sample whose measurement the simulated network lost has neither); ``prev`` pairs the
+    plant's receipt of actuation k (sent in measurement k + 1) with actuation k."""
+    ks = [k for k in range(a.n) if a.meas[k] is not None and a.act[k] is not None]
+    out = {
+        "meas_send": np.array([a.meas[k]["send_ns"] for k in ks], dtype=np.int64),
+        "recv": np.array([a.act[k]["meas_recv_ns"] for k in ks], dtype=np.int64),
+        "act_send": np.array([a.act[k]["send_ns"] for k in ks], dtype=np.int64),
+        "step": np.array([a.act[k].get("step_ns", 0) for k in ks], dtype=np.int64),
+        "act_log": np.array([a.act_log_ns[k] for k in ks], dtype=np.int64),
+    }
+    pk = [k for k in ks if k + 1 < a.n and a.meas[k + 1] is not None]
+    out["prev"] = np.array([a.meas[k + 1].get("prev_act_recv_ns", 0) for k in pk], dtype=np.int64)
+    out["prev_act_send"] = np.array([a.act[k]["send_ns"] for k in pk], dtype=np.int64)
+    out["prev_meas_send"] = np.array([a.meas[k]["send_ns"] for k in pk], dtype=np.int64)
+    return out
+
+
 def _hops(a: LogArrays) -> dict:
-    meas_send = np.array([m["send_ns"] for m in a.meas], dtype=np.int64)
-    recv = np.array([m["meas_recv_ns"] for m in a.act], dtype=np.int64)
-    act_send = np.array([m["send_ns"] for m in a.act], dtype=np.int64)
-    step = np.array([m["step_ns"] for m in a.act], dtype=np.int64)
+    T = _timing(a)
+    meas_send, recv, act_send = T["meas_send"], T["recv"], T["act_send"]
     out = {
         "plant_to_controller": latency_stats(recv - meas_send),
-        "controller_step": latency_stats(step),
+        "controller_step": latency_stats(T["step"]),
         "controller_in_to_out": latency_stats(act_send - recv),
-        "controller_to_recorder": latency_stats(a.act_log_ns - act_send),
+        "controller_to_recorder": latency_stats(T["act_log"] - act_send),
         "sensor_to_actuator_send": latency_stats(act_send - meas_send),
     }
-    prev = np.array([m.get("prev_act_recv_ns", 0) for m in a.meas[1:]], dtype=np.int64)
+    prev = T["prev"]
     if prev.size and np.all(prev > 0):
-        out["controller_to_plant"] = latency_stats(prev - act_send[: prev.size])
-        out["sensor_to_actuator"] = latency_stats(prev - meas_send[: prev.size])
+        out["controller_to_plant"] = latency_stats(prev - T["prev_act_send"])
+        out["sensor_to_actuator"] = latency_stats(prev - T["prev_meas_send"])
     return out
 
 
@@ -72,10 +89,25 @@ def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarr
         "theta_star": [float(v) for v in sys_.theta_star],
     }
     V = np.zeros(0)
+    fx = L.effects
+    if fx is not None:
+        ml = np.asarray(fx.get("meas_lost", []), dtype=float)
+        al = np.asarray(fx.get("act_lost", []), dtype=float)
+        if ml.size and al.size:
+            al = al * (ml == 0.0)  # an actuation is lost only if it was sent: its measurement arrived
+        # the realised effects the log carries: losses the injector made (stale arrivals are the
+        # plant's count, in the outcome)
+        summary["effects"] = {"meas_lost": int(ml.sum()), "act_lost": int(al.sum()),
+                              "samples": len(next(iter(fx.values())))}
     if a.n:
         lim = cfg.limits
-        m, V = closed_loop_metrics(a.x, a.xm, a.theta, sys_.theta_star, sys_.design.P, sys_.Ginv, sys_.absb,
-                                   lim.x_bound, lim.theta_bound)
+        keep = ~a.lost if a.lost is not None and a.lost.any() else slice(None)
+        # a sample without a measurement has no x: the figures are over the measured samples (and
+        # with sensor effects the log's x is the measurement, not the plant's state)
+        m, Vk = closed_loop_metrics(a.x[keep], a.xm[keep], a.theta[keep], sys_.theta_star, sys_.design.P, sys_.Ginv,
+                                    sys_.absb, lim.x_bound, lim.theta_bound)
+        V = np.full(a.n, np.nan)
+        V[np.arange(a.n)[keep][: Vk.shape[0]]] = Vk
         summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                         "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
                         "latency": _hops(a)})
@@ -208,9 +240,8 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
     ax.grid(True)
     save(fig, "lyapunov.png")
 
-    meas_send = np.array([m["send_ns"] for m in a.meas], dtype=np.int64)
-    recv = np.array([m["meas_recv_ns"] for m in a.act], dtype=np.int64)
-    act_send = np.array([m["send_ns"] for m in a.act], dtype=np.int64)
+    T = _timing(a)
+    meas_send, recv, act_send = T["meas_send"], T["recv"], T["act_send"]
     series = [(lab, key, (v * 1e-3)[np.isfinite(v * 1e-3)]) for lab, key, v in (
         ("plant -> controller", "plant_to_controller", recv - meas_send),
         ("controller in -> out", "controller_in_to_out", act_send - recv),
@@ -267,6 +298,12 @@ def report_text(s: dict) -> str:
         for role, c in s["counters"].items():
             lines.append(f"  frames rejected/ignored by the {role}: "
                          + (", ".join(f"{k} {v}" for k, v in sorted(c.items())) or "none"))
+    if s.get("effects"):
+        fx = s["effects"]
+        stale = ((out or {}).get("effects") or {}).get("plant", {}).get("stale")
+        lines.append(f"  simulated effects (realised, in the log): measurements lost {fx['meas_lost']}, actuations "
+                     f"lost {fx['act_lost']}" + (f", stale arrivals dropped {stale}" if stale is not None else "")
+                     + "; the figures below are over the measured samples, of the measured state")
     if "theta_final" in s:
         lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
                   "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),

@@ -151,10 +151,18 @@ def effects_cfg(seed_cfg, **over):
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
-def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transport):
+def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transport, tmp_path):
+    """... and over a bus the log holds the realised effects: it is complete (a lost frame is not
+    a missing one), the report counts the losses, and the replay reproduces every output."""
+    import json
+
+    from tests.conftest import dstr_main
+
     cfg = effects_cfg(seed_cfg, transport=transport)
     ref = run_single(build_system(cfg))
-    o = run(cfg, record=False)
+    log = tmp_path / "fx.mcap"
+    bus = transport != "inproc"
+    o = run(cfg, record=bus, log=str(log) if bus else None)
     assert o.status == "complete", (o.status, o.messages)
     assert o.steps == ref.metrics.steps == 2001
     for name, a, b in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta), ("xm", o.xm, ref.xm),
@@ -164,3 +172,21 @@ def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transp
     assert o.plant["effects"] == ref.counters and min(ref.counters.values()) > 0, (o.plant["effects"], ref.counters)
     assert o.controller["held"] == ref.counters["meas_lost"]
     assert not o.counters, o.counters  # no frame was refused: the gaps are the injector's, not the bus's
+    if not bus:
+        return
+    assert o.log_complete and not o.log_missing, (o.log_missing, o.messages)
+    rep = dstr_main("report", log, "--json")
+    s = json.loads(rep.stdout)
+    assert rep.returncode == 0 and s["samples"] == 2001 and not any(s["missing"].values()), s["missing"]
+    assert s["effects"] == {"meas_lost": ref.counters["meas_lost"], "act_lost": ref.counters["act_lost"],
+                            "samples": 2001}
+    from recording.mcaplog import read_log
+
+    L = read_log(log)
+    seqs = {ch: {m["seq"] for m in L.messages[ch]} for ch in ("meas", "act", "tele")}  # retransmissions once
+    lost = set(np.flatnonzero(np.isnan(ref.rec[:, 11])).tolist())  # the in-process run's lost measurements
+    assert seqs["meas"] == seqs["act"] == set(range(2001)) - lost and len(lost) == ref.counters["meas_lost"]
+    assert seqs["tele"] == set(range(2001))  # telemetry for the held samples too
+    assert L.lost_measurements() == lost
+    rp = dstr_main("replay", log)
+    assert rp.returncode == 0 and "replay OK: 2001 samples" in rp.stdout, rp.stdout + rp.stderr
