@@ -47,6 +47,16 @@ def _seconds_list(text: str) -> tuple[float, ...]:
     return vals
 
 
+def _number_list(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not vals:
+        raise argparse.ArgumentTypeError("empty list")
+    return vals
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="dstr", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -66,6 +76,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", dest="json_path", default=None, help="write the JSON result to this path ('-' = stdout)")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     s.add_argument("--no-boundaries", action="store_true", help="skip the stability-boundary bisections")
+    s.add_argument("--jitter", type=_seconds_list, default=None,
+                   help="Monte Carlo: comma-separated uniform jitter bounds (s)")
+    s.add_argument("--meas-loss", type=_number_list, default=None,
+                   help="Monte Carlo: comma-separated Bernoulli measurement loss rates (0..1)")
+    s.add_argument("--act-loss", type=_number_list, default=None,
+                   help="Monte Carlo: comma-separated Bernoulli actuation loss rates (0..1)")
+    s.add_argument("--noise", type=_number_list, default=None,
+                   help="Monte Carlo: comma-separated sensor noise sigmas (state units, both states)")
+    s.add_argument("--seeds", type=int, default=None, help="Monte Carlo replications per grid point")
+    s.add_argument("--dask", default=None, help="run the lanes on this Dask distributed scheduler (tcp://HOST:PORT)")
 
     r = sub.add_parser("run", help="run the controller and plant as separate processes over a bus")
     r.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")

@@ -108,8 +108,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     cfg = load_config(args.config)
     # the flags against the limits of [sweep] (samples, grid size) before anything runs
-    with_sweep_overrides(cfg, h=args.h, tau=args.tau, duration=args.duration, boundaries=not args.no_boundaries)
+    mc_flags = {k: getattr(args, k, None) for k in ("jitter", "meas_loss", "act_loss", "noise", "seeds", "dask")}
+    cfg = with_sweep_overrides(cfg, h=args.h, tau=args.tau, duration=args.duration,
+                               boundaries=not args.no_boundaries, **mc_flags)
     sw = cfg.sweep
+    if sw.jitter or sw.meas_loss or sw.act_loss or sw.noise or sw.seeds > 1:
+        from dstr.cmd_montecarlo import cmd_monte_carlo
+
+        return cmd_monte_carlo(args, cfg, t_start)
     duration = sw.duration if args.duration is None else args.duration
     hs, taus = check_grid(sw.h if args.h is None else args.h, sw.tau if args.tau is None else args.tau, duration)
     out = Path(args.out if args.out is not None else sw.out)

@@ -116,6 +116,9 @@ MAX_WAIT_S = 3600.0
 #: Most (h, tau) runs in one sweep grid (rows of the result, its CSV and its JSON).
 MAX_SWEEP_RUNS = 10_000
 
+#: Most Monte Carlo replications per grid point (``sweep.seeds``).
+MAX_SEEDS = 100_000
+
 #: Smallest sweep.boundary_tol (s): a bisection of a bracket of at most 2 s stops after ~31
 #: halvings at 1e-9 s; below ~1e-16 s the bracket's ends become adjacent floats and it never stops.
 MIN_BOUNDARY_TOL = 1.0e-9
@@ -345,6 +348,15 @@ class SweepConfig:
     boundary_tol: float = 1.0e-4
     boundary_tau_at_h: float = 0.01
     boundary_h_at_tau: float = 0.0
+    #: Monte Carlo axes (empty: not swept): jitter bounds (s), Bernoulli loss rates (-), noise sigma
+    jitter: tuple[float, ...] = ()
+    meas_loss: tuple[float, ...] = ()
+    act_loss: tuple[float, ...] = ()
+    noise: tuple[float, ...] = ()
+    #: replications per grid point (seeds network.seed + i); > 1 or any axis above: a Monte Carlo sweep
+    seeds: int = 1
+    #: a Dask distributed scheduler ("tcp://host:8786") to run the lanes on; "": this machine
+    dask: str = ""
 
 
 @dataclass(frozen=True)
@@ -542,7 +554,11 @@ _RUN_FLAGS = {"h": ("--h", "simulation.h"), "tau": ("--tau", "simulation.tau"),
               "duration": ("--duration", "simulation.duration")}
 
 #: The flags of `dstr sweep` that override [sweep] keys: (flag, key).
-_SWEEP_FLAGS = {"h": ("--h", "sweep.h"), "tau": ("--tau", "sweep.tau"), "duration": ("--duration", "sweep.duration")}
+_SWEEP_FLAGS = {"h": ("--h", "sweep.h"), "tau": ("--tau", "sweep.tau"), "duration": ("--duration", "sweep.duration"),
+                "jitter": ("--jitter", "sweep.jitter"), "meas_loss": ("--meas-loss", "sweep.meas_loss"),
+                "act_loss": ("--act-loss", "sweep.act_loss"), "noise": ("--noise", "sweep.noise"),
+                "seeds": ("--seeds", "sweep.seeds"), "dask": ("--dask", "sweep.dask")}
+_SWEEP_TYPES = {"duration": float, "seeds": int, "dask": str}
 
 
 def _naming_flags(exc: ConfigError, flags: dict, over: dict) -> ConfigError:
@@ -584,20 +600,24 @@ def with_overrides(cfg: Config, **over: Any) -> Config:
 
 
 def with_sweep_overrides(cfg: Config, h: Any = None, tau: Any = None, duration: Any = None,
-                         boundaries: bool = True) -> Config:
+                         boundaries: bool = True, **more: Any) -> Config:
     """Return a copy with the flags of `dstr sweep` applied to ``[sweep]`` and validated.
 
-    ``h``, ``tau``: sequences of seconds; ``duration``: seconds; ``None`` keeps the
-    config's value. ``boundaries=False`` (``--no-boundaries``) skips the checks of the
-    ``sweep.boundary_*`` keys, which such a sweep does not use. An error that a flag
-    caused names the flag and the key (``--h: sweep.h ...``).
+    ``h``, ``tau``: sequences of seconds; ``duration``: seconds; in ``more``, the Monte Carlo
+    flags ``jitter``, ``meas_loss``, ``act_loss``, ``noise`` (sequences), ``seeds`` (int) and
+    ``dask`` (address). ``None`` keeps the config's value. ``boundaries=False``
+    (``--no-boundaries``) skips the checks of the ``sweep.boundary_*`` keys, which such a sweep
+    does not use. An error that a flag caused names the flag and the key (``--h: sweep.h ...``).
     """
-    over = {"h": h, "tau": tau, "duration": duration}
+    unknown = sorted(set(more) - set(_SWEEP_FLAGS))
+    if unknown:
+        raise TypeError(f"with_sweep_overrides: unknown override {unknown[0]!r}")
+    over = {"h": h, "tau": tau, "duration": duration, **more}
     try:
         sw = cfg.sweep
         for name, (_flag, key) in _SWEEP_FLAGS.items():
-            if over[name] is not None:
-                tp = float if name == "duration" else tuple[float, ...]
+            if over.get(name) is not None:
+                tp = _SWEEP_TYPES.get(name, tuple[float, ...])
                 sw = dataclasses.replace(sw, **{name: _coerce(over[name], tp, key)})
         _validate_sweep(sw, boundaries)
         from plant_sim.plant import Plant
@@ -929,6 +949,18 @@ def _validate_sweep(sw: SweepConfig, boundaries: bool) -> None:
         raise ConfigError(f"len(sweep.h) x sweep.duration / min(sweep.h) = {len(hs)} x {T / h_min:.3g} = {n_ref:.3g} "
                           f"reference samples exceeds the limit of {MAX_SAMPLES:,} (the sweep holds the continuous "
                           "reference on every h's grid, padded to the finest)")
+    for key, vals, hi in (("sweep.jitter", sw.jitter, math.inf), ("sweep.meas_loss", sw.meas_loss, 1.0),
+                          ("sweep.act_loss", sw.act_loss, 1.0), ("sweep.noise", sw.noise, math.inf)):
+        for v in vals:
+            if not 0.0 <= v <= hi:
+                raise ConfigError(f"{key} values must be in [0, {hi:g}], got {list(vals)}")
+    if not 1 <= sw.seeds <= MAX_SEEDS:
+        raise ConfigError(f"sweep.seeds must be in 1..{MAX_SEEDS:,} (replications per grid point), got {sw.seeds!r}")
+    if sw.jitter and max(taus) + max(sw.jitter) > 0:
+        line = len(hs) * len(taus) * len(sw.jitter) * ((max(taus) + max(sw.jitter)) / h_min + 3.0)
+        if not line <= MAX_SAMPLES * 4:
+            raise ConfigError(f"the sweep's arrival rings, (max(sweep.tau) + max(sweep.jitter)) / min(sweep.h) slots "
+                              f"per run, hold {line:.3g} samples in all, over the limit of {4 * MAX_SAMPLES:,}")
     runs = len(hs) * len(taus)
     if runs > MAX_SWEEP_RUNS:
         raise ConfigError(f"the sweep grid len(sweep.h) x len(sweep.tau) = {len(hs)} x {len(taus)} = {runs:,} runs "
