@@ -7,6 +7,9 @@
 * ``batch``: :func:`study.sampled.run_batch` over N lanes (default 10^4: 100
   latencies 0..10 ms x 100 Gamma scales 0.5..2 at h = 1 ms), T = 10 s; the
   figure is config-steps per second of the whole call (setup included).
+* ``batch_effects``: the same lanes with every effect on (:data:`EFFECTS`), each lane its
+  own seed, measured in the same run.
+* ``monte_carlo``: 1,000 seeds x 40 s at h = 1 ms, every effect on, wall time of the call.
 * ``baseline``: the seed's Chapter13_Lesson3.py loop body -- a NumPy 7-vector,
   RK4 at dt = 1 ms, new arrays every step, V and the CSV quantities computed
   each sample -- measured in this same process.
@@ -37,10 +40,17 @@ import numba
 import numpy as np
 
 from dstr.config import load_config
+from plant_sim.effects import Effects, Loss
 from study.sampled import Lane, run_batch, run_single
 from study.system import build_system
 
 ROOT = Path(__file__).resolve().parent.parent
+
+#: every effect at once: jitter, both losses (one bursty), sensor noise and quantum, actuator
+#: quantum and saturation, a constant and a sinusoidal disturbance, actuator dynamics
+EFFECTS = Effects(jitter_max=0.002, meas_loss=Loss(p=0.05), act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_bad=0.7),
+                  noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-5.0, u_max=5.0,
+                  d0=0.05, d1=0.1, w_d=2.5, phase=0.4, wa=30.0, za=0.7)
 
 
 def seed_baseline(sys_, n_steps: int) -> float:
@@ -111,6 +121,7 @@ def main() -> int:
     ap.add_argument("--batch-duration", type=float, default=10.0)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--baseline-steps", type=int, default=4000)
+    ap.add_argument("--mc-seeds", type=int, default=1000, help="seeds of the Monte Carlo figure (40 s each)")
     a = ap.parse_args()
     cfg = load_config(ROOT / "configs" / "default.toml")
     s = build_system(cfg)
@@ -140,6 +151,25 @@ def main() -> int:
         div = sum(m.diverged for m in res.metrics)
     batch = [steps / t for t in bt]
 
+    import dataclasses
+
+    fx_lanes = [dataclasses.replace(ln, effects=dataclasses.replace(EFFECTS, seed=i)) for i, ln in enumerate(lanes)]
+    run_batch(s, fx_lanes[:8], duration=0.5)  # compile / load the effects lanes
+    ft, fsteps, fdiv = [], 0, 0
+    for _ in range(max(1, a.repeat // 2 + 1)):
+        t0 = time.perf_counter()
+        res = run_batch(s, fx_lanes, duration=a.batch_duration)
+        ft.append(time.perf_counter() - t0)
+        fsteps = int(res.steps.sum())
+        fdiv = sum(m.diverged for m in res.metrics)
+    batch_fx = [fsteps / t for t in ft]
+    mc_lanes = [Lane(0.001, 0.0, 1.0, dataclasses.replace(EFFECTS, seed=i)) for i in range(a.mc_seeds)]
+    mt = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        mres = run_batch(s, mc_lanes, duration=40.0)
+        mt.append(time.perf_counter() - t0)
+
     out = {
         "single_steps_per_s": max(single),
         "single_steps_per_s_median": statistics.median(single),
@@ -153,10 +183,18 @@ def main() -> int:
         "batch_config_steps_per_s": max(batch),
         "batch_config_steps_per_s_median": statistics.median(batch),
         "batch_wall_s": min(bt),
+        "batch_effects_config_steps_per_s": max(batch_fx),
+        "batch_effects_config_steps_per_s_median": statistics.median(batch_fx),
+        "batch_effects_diverged_lanes": fdiv,
+        "ratio_batch_effects_to_plain": max(batch_fx) / max(batch),
+        "monte_carlo_seeds": a.mc_seeds,
+        "monte_carlo_wall_s": min(mt),
+        "monte_carlo_diverged": sum(m.diverged for m in mres.metrics),
         "threads": numba.get_num_threads(),
         "threading_layer": numba.threading_layer(),
         "loadavg_1min": os.getloadavg()[0],
-        "goals": {"single_steps_per_s": 5e5, "batch_config_steps_per_s": 5e7},
+        "goals": {"single_steps_per_s": 5e5, "batch_config_steps_per_s": 5e7,
+                  "batch_effects_config_steps_per_s": 3e7, "monte_carlo_wall_s": 10.0},
     }
     if a.json:
         print(json.dumps(out))
@@ -169,6 +207,9 @@ def main() -> int:
     print(f"{'ratio single / baseline':<44}{out['ratio_single_to_baseline']:>14.1f}")
     print(f"{f'batch, {len(lanes)} lanes x {a.batch_duration:g} s (config-steps/s)':<44}"
           f"{out['batch_config_steps_per_s']:>14.4g}{out['batch_config_steps_per_s_median']:>14.4g}")
+    print(f"{f'batch, every effect on, same lanes (config-steps/s)':<44}"
+          f"{out['batch_effects_config_steps_per_s']:>14.4g}{out['batch_effects_config_steps_per_s_median']:>14.4g}")
+    print(f"{f'Monte Carlo, {a.mc_seeds} seeds x 40 s, h = 1 ms (wall s)':<44}{out['monte_carlo_wall_s']:>14.3g}")
     print(f"threads {out['threads']} ({out['threading_layer']}), load average {out['loadavg_1min']:.2f}, "
           f"{steps} config-steps, {div} lanes diverged")
     return 0

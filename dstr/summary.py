@@ -103,7 +103,7 @@ def summary_text(o: RunOutcome, sys_) -> str:
     else:
         lines.append("Frames rejected/ignored: none")
     fx = effects_counts(o)
-    if fx:
+    if any(fx.values()):
         lines.append(f"Simulated effects: measurements lost {fx['meas_lost']} (the controller held "
                      f"{fx['held']} samples without an update), actuations lost {fx['act_lost']}, stale "
                      f"arrivals dropped {fx['stale']}")

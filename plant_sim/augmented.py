@@ -190,22 +190,22 @@ def schedule(apc: np.ndarray, ec: np.ndarray, ring: np.ndarray, k: int, u: float
 
 
 @njit(cache=True, nogil=True)
-def _gamma(apc, table, sig, out):
-    """out = Gamma(h - sig) for an offset sig in [0, h] (exact special offsets first)."""
+def _gamma(apc, table, sig, out, off):
+    """out[off:off + n] = Gamma(h - sig) for an offset sig in [0, h] (exact special offsets first)."""
     n = int(apc[A_N])
     o = A_OFF + NZ_MAX * NZ_MAX
     if sig == 0.0:
         for i in range(n):
-            out[i] = apc[o + 2 * NZ_MAX + i]
+            out[off + i] = apc[o + 2 * NZ_MAX + i]
         return
     if sig == apc[A_DELTA]:
         for i in range(n):
-            out[i] = apc[o + NZ_MAX + i]
+            out[off + i] = apc[o + NZ_MAX + i]
         return
     s = apc[A_H] - sig
     if s <= 0.0:
         for i in range(n):
-            out[i] = 0.0
+            out[off + i] = 0.0
         return
     w = apc[A_WCELL]
     nc = int(apc[A_NCELL])
@@ -218,7 +218,7 @@ def _gamma(apc, table, sig, out):
         acc = table[c, (T - 1) * n + i]
         for j in range(T - 2, -1, -1):
             acc = table[c, j * n + i] + b * acc
-        out[i] = table[c, T * n + i] + b * acc
+        out[off + i] = table[c, T * n + i] + b * acc
 
 
 @njit(cache=True, nogil=True)
@@ -245,23 +245,7 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
     """
     n = int(apc[A_N])
     W = ring.shape[0]
-    ne = 0
-    j0 = k - m_hi
-    if j0 < 0:
-        j0 = 0
-    for j in range(j0, k - m_lo + 1):
-        s = j % W
-        if ring[s, 3] == j and ring[s, 1] == k:
-            o = ring[s, 2]
-            # insertion by (offset, seq): at one instant the newer actuation comes last and wins
-            p = ne
-            while p > 0 and (ev[p - 1, 0] > o or (ev[p - 1, 0] == o and ev[p - 1, 1] > j)):
-                ev[p, 0] = ev[p - 1, 0]
-                ev[p, 1] = ev[p - 1, 1]
-                p -= 1
-            ev[p, 0] = o
-            ev[p, 1] = j
-            ne += 1
+    og = A_OFF + NZ_MAX * NZ_MAX
     # Phi z
     for i in range(n):
         base = A_OFF + i * n
@@ -269,30 +253,61 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
         for q in range(1, n):
             acc += apc[base + q] * z[q]
         tmp[i] = acc
-    og = A_OFF + NZ_MAX * NZ_MAX
     cur = aps[0]
-    pos = 0.0
     delta = apc[A_DELTA]
-    ga = tmp[n: 2 * n]
-    gb = tmp[2 * n: 3 * n]
-    for e in range(ne):
-        j = ev[e, 1]
-        if j <= aps[1]:
-            aps[2] += 1.0  # stale: an older actuation than the one applied
-            continue
-        o = ev[e, 0]
-        v = ring[int(j) % W, 0]
-        if pos == 0.0 and o == delta:
+    pos = 0.0
+    have = False  # tmp[2n:3n] holds Gamma(h - pos)
+    if apc[A_NCELL] == 0.0:
+        # no jitter: the one actuation that can arrive in interval k is k - m, at delta
+        j = k - m_lo
+        s = j % W
+        if j >= 0 and ring[s, 3] == j and ring[s, 1] == k and j > aps[1]:
             for i in range(n):
                 tmp[i] += apc[og + i] * cur  # G_old
-        else:
-            _gamma(apc, table, pos, ga)
-            _gamma(apc, table, o, gb)
-            for i in range(n):
-                tmp[i] += (ga[i] - gb[i]) * cur
-        pos = o
-        cur = v
-        aps[1] = j
+            cur = ring[s, 0]
+            aps[1] = j
+            pos = delta
+    else:
+        ne = 0
+        j0 = k - m_hi
+        if j0 < 0:
+            j0 = 0
+        for j in range(j0, k - m_lo + 1):
+            s = j % W
+            if ring[s, 3] == j and ring[s, 1] == k:
+                o = ring[s, 2]
+                # insertion by (offset, seq): at one instant the newer actuation comes last and wins
+                p = ne
+                while p > 0 and (ev[p - 1, 0] > o or (ev[p - 1, 0] == o and ev[p - 1, 1] > j)):
+                    ev[p, 0] = ev[p - 1, 0]
+                    ev[p, 1] = ev[p - 1, 1]
+                    p -= 1
+                ev[p, 0] = o
+                ev[p, 1] = j
+                ne += 1
+        for e in range(ne):
+            j = int(ev[e, 1])
+            if j <= aps[1]:
+                aps[2] += 1.0  # stale: an older actuation than the one applied
+                continue
+            o = ev[e, 0]
+            v = ring[j % W, 0]
+            if pos == 0.0 and o == delta:
+                for i in range(n):
+                    tmp[i] += apc[og + i] * cur  # G_old
+            else:
+                if have:  # Gamma(h - pos) is the previous piece's end, in tmp[2n:3n]
+                    for i in range(n):
+                        tmp[n + i] = tmp[2 * n + i]
+                else:
+                    _gamma(apc, table, pos, tmp, n)
+                _gamma(apc, table, o, tmp, 2 * n)
+                have = True
+                for i in range(n):
+                    tmp[i] += (tmp[n + i] - tmp[2 * n + i]) * cur
+            pos = o
+            cur = v
+            aps[1] = j
     if pos == delta:
         for i in range(n):
             tmp[i] += apc[og + NZ_MAX + i] * cur  # G_new
@@ -300,13 +315,13 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
         for i in range(n):
             tmp[i] += apc[og + 2 * NZ_MAX + i] * cur  # Gh
     else:
-        _gamma(apc, table, pos, ga)
+        if not have:
+            _gamma(apc, table, pos, tmp, 2 * n)
         for i in range(n):
-            tmp[i] += ga[i] * cur
+            tmp[i] += tmp[2 * n + i] * cur
     aps[0] = cur
     for i in range(n):
         z[i] = tmp[i]
-
 
 class EffectPlant:
     """The plant with its effects, one sample at a time: the plant simulator's side of

@@ -60,6 +60,11 @@ __all__ = [
     "actuate",
     "sense",
     "realise",
+    "jitter_scalar",
+    "lost_scalar",
+    "noise_scalar",
+    "quantise",
+    "actuate_scalar",
 ]
 
 #: The effects' random streams, in the order SeedSequence children are spawned.
@@ -274,14 +279,59 @@ def uniform(key: np.uint64, i: int) -> float:
     return float(z >> _S11) * _TWO53
 
 
+# The draws, with scalar arguments only: the batch lane calls these in its loop (a call that
+# passes arrays costs ~70 ns in reference counting when it is not inlined), and the array-taking
+# functions below, which the plant simulator and realise() use, are built on them: one
+# definition of each value.
+
+@njit(cache=True, nogil=True)
+def jitter_scalar(key: np.uint64, k: int, jmax: float) -> float:
+    """j_k = jmax U_k (s)."""
+    return jmax * uniform(key, k) if jmax > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def lost_scalar(key: np.uint64, k: int, bad: bool, p_gb: float, p_bg: float, loss_good: float,
+                loss_bad: float) -> tuple[bool, bool]:
+    """(frame k lost?, the chain's next state: bad?) of a Gilbert-Elliott chain in state ``bad``."""
+    lost = uniform(key, 2 * k) < (loss_bad if bad else loss_good)
+    v = uniform(key, 2 * k + 1)
+    nxt = (not v < p_bg) if bad else (v < p_gb)
+    return lost, nxt
+
+
+@njit(cache=True, nogil=True)
+def noise_scalar(key: np.uint64, k: int, s1: float, s2: float) -> tuple[float, float]:
+    """(n1, n2) of sample k: the Box-Muller pair of draws 2k, 2k + 1, scaled by sigma."""
+    if s1 == 0.0 and s2 == 0.0:
+        return 0.0, 0.0
+    u1 = uniform(key, 2 * k)
+    u2 = uniform(key, 2 * k + 1)
+    rad = math.sqrt(-2.0 * math.log(1.0 - u1))
+    a = 2.0 * math.pi * u2
+    return s1 * (rad * math.cos(a)), s2 * (rad * math.sin(a))
+
+
+@njit(cache=True, nogil=True)
+def quantise(v: float, q: float) -> float:
+    """q round(v / q) (round half to even); q = 0: v."""
+    return q * np.rint(v / q) if q > 0.0 else v
+
+
+@njit(cache=True, nogil=True)
+def actuate_scalar(u: float, on: bool, q: float, u_min: float, u_max: float) -> float:
+    """The applied input of an actuation u: quantised, then saturated (``on`` False: u)."""
+    if not on:
+        return u
+    return min(max(quantise(u, q), u_min), u_max)
+
+
 @njit(cache=True, nogil=True)
 def draw_jitter(ec: np.ndarray, keys: np.ndarray, tj: np.ndarray, k: int) -> float:
     """Jitter j_k >= 0 (s) of actuation k."""
     if ec[EC_TJ] != 0.0:
         return tj[k]
-    if ec[EC_JMAX] > 0.0:
-        return ec[EC_JMAX] * uniform(keys[0], k)
-    return 0.0
+    return jitter_scalar(keys[0], k, ec[EC_JMAX])
 
 
 @njit(cache=True, nogil=True)
@@ -294,14 +344,8 @@ def draw_lost(ec: np.ndarray, off: int, tix: int, key: np.uint64, tl: np.ndarray
         return tl[k] != 0.0
     if ec[off] == 0.0:
         return False
-    bad = gst[g] != 0.0
-    lost = uniform(key, 2 * k) < (ec[off + 4] if bad else ec[off + 3])
-    v = uniform(key, 2 * k + 1)
-    if bad:
-        if v < ec[off + 2]:
-            gst[g] = 0.0
-    elif v < ec[off + 1]:
-        gst[g] = 1.0
+    lost, bad = lost_scalar(key, k, gst[g] != 0.0, ec[off + 1], ec[off + 2], ec[off + 3], ec[off + 4])
+    gst[g] = 1.0 if bad else 0.0
     return lost
 
 
@@ -310,20 +354,7 @@ def draw_noise(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int) -> tupl
     """Sensor noise (n1, n2) of sample k (state units)."""
     if ec[EC_TN] != 0.0:
         return tn[k, 0], tn[k, 1]
-    s1 = ec[EC_SIGMA]
-    s2 = ec[EC_SIGMA + 1]
-    if s1 == 0.0 and s2 == 0.0:
-        return 0.0, 0.0
-    u1 = uniform(keys[3], 2 * k)
-    u2 = uniform(keys[3], 2 * k + 1)
-    rad = math.sqrt(-2.0 * math.log(1.0 - u1))
-    a = 2.0 * math.pi * u2
-    return s1 * (rad * math.cos(a)), s2 * (rad * math.sin(a))
-
-
-@njit(cache=True, nogil=True)
-def _quantise(v: float, q: float) -> float:
-    return q * np.rint(v / q) if q > 0.0 else v
+    return noise_scalar(keys[3], k, ec[EC_SIGMA], ec[EC_SIGMA + 1])
 
 
 @njit(cache=True, nogil=True)
@@ -332,16 +363,13 @@ def sense(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int, x1: float, x
     if ec[EC_SENSE] == 0.0:
         return x1, x2
     n1, n2 = draw_noise(ec, keys, tn, k)
-    return _quantise(x1 + n1, ec[EC_SQ]), _quantise(x2 + n2, ec[EC_SQ + 1])
+    return quantise(x1 + n1, ec[EC_SQ]), quantise(x2 + n2, ec[EC_SQ + 1])
 
 
 @njit(cache=True, nogil=True)
 def actuate(ec: np.ndarray, u: float) -> float:
     """The input the plant applies for an actuation u: quantised, then saturated."""
-    if ec[EC_SAT] == 0.0:
-        return u
-    v = _quantise(u, ec[EC_UQ])
-    return min(max(v, ec[EC_UMIN]), ec[EC_UMAX])
+    return actuate_scalar(u, ec[EC_SAT] != 0.0, ec[EC_UQ], ec[EC_UMIN], ec[EC_UMAX])
 
 
 @njit(cache=True, nogil=True)

@@ -27,8 +27,9 @@ from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_hold, ke
 from study.metrics import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
 from study.system import System, design_from_config, n_samples
 from plant_sim.augmented import NZ_MAX, GAMMA_TERMS, advance, augment, build_augmented, ring_slots, schedule
-from plant_sim.effects import (EC_AL, EC_ML, EC_TAL, EC_TML, Effects, draw_jitter, draw_lost,
-                               effect_coefficients, sense, stream_keys, trace_arrays)
+from plant_sim.effects import (EC_AL, EC_JMAX, EC_ML, EC_SENSE, EC_SIGMA, EC_SQ, EC_TAL, EC_TJ, EC_TML, EC_TN,
+                               Effects, effect_coefficients, jitter_scalar, lost_scalar, noise_scalar, quantise,
+                               stream_keys, trace_arrays)
 from plant_sim.exact import NPCOEF, build_plant_coefficients, plant_step
 
 __all__ = ["Lane", "SampledRun", "BatchResult", "run_single", "run_batch", "REC_COLUMNS", "RTAB_MAX_BYTES",
@@ -122,6 +123,23 @@ def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys,
     """
     k_tail = int(0.75 * (N + 1))
     acc_init(acc)
+    # The effects' settings as scalars, and the draws by the scalar functions of
+    # plant_sim.effects (the dispatch of draw_lost, draw_jitter and sense, written out here
+    # because a call that passes arrays costs more than the whole step without effects).
+    tj_on = ec[EC_TJ] != 0.0
+    tml_on = ec[EC_TML] != 0.0
+    tal_on = ec[EC_TAL] != 0.0
+    tn_on = ec[EC_TN] != 0.0
+    ml_on = ec[EC_ML] != 0.0
+    al_on = ec[EC_AL] != 0.0
+    jmax = ec[EC_JMAX]
+    sense_on = ec[EC_SENSE] != 0.0
+    s1 = ec[EC_SIGMA]
+    s2 = ec[EC_SIGMA + 1]
+    q1 = ec[EC_SQ]
+    q2 = ec[EC_SQ + 1]
+    m_bad = False
+    a_bad = False
     for k in range(N + 1):
         t = k * h
         if use_tab:
@@ -160,9 +178,19 @@ def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys,
             rec[k, 8] = st[4]
             rec[k, 10] = V
             rec[k, 14] = aps[0]
-        m_lost = draw_lost(ec, EC_ML, EC_TML, keys[1], tml, k, gst, 0)
-        a_lost = draw_lost(ec, EC_AL, EC_TAL, keys[2], tal, k, gst, 1)
-        jit = draw_jitter(ec, keys, tj, k)
+        if tml_on:
+            m_lost = tml[k] != 0.0
+        elif ml_on:
+            m_lost, m_bad = lost_scalar(keys[1], k, m_bad, ec[EC_ML + 1], ec[EC_ML + 2], ec[EC_ML + 3], ec[EC_ML + 4])
+        else:
+            m_lost = False
+        if tal_on:
+            a_lost = tal[k] != 0.0
+        elif al_on:
+            a_lost, a_bad = lost_scalar(keys[2], k, a_bad, ec[EC_AL + 1], ec[EC_AL + 2], ec[EC_AL + 3], ec[EC_AL + 4])
+        else:
+            a_lost = False
+        jit = tj[k] if tj_on else jitter_scalar(keys[0], k, jmax)
         u = 0.0
         if m_lost:
             cnt[0] += 1.0
@@ -170,7 +198,16 @@ def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys,
             y1 = math.nan
             y2 = math.nan
         else:
-            y1, y2 = sense(ec, keys, tn, k, x1, x2)
+            y1 = x1
+            y2 = x2
+            if sense_on:
+                if tn_on:
+                    n1 = tn[k, 0]
+                    n2 = tn[k, 1]
+                else:
+                    n1, n2 = noise_scalar(keys[3], k, s1, s2)
+                y1 = quantise(x1 + n1, q1)
+                y2 = quantise(x2 + n2, q2)
             u = kernel_step(c, st, y1, y2, r)
             if a_lost:
                 cnt[1] += 1.0

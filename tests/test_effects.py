@@ -107,7 +107,7 @@ def test_the_gamma_table_matches_the_matrix_exponential(seed_sys):
         out = np.zeros(7)
         scale = np.abs(zoh(ap.A, ap.B, h)[1]).max()
         for sig in np.random.default_rng(5).uniform(0.0, h, 200):
-            _gamma(apc, table, sig, out)
+            _gamma(apc, table, sig, out, 0)
             ref = zoh(ap.A, ap.B, h - sig)[1]
             assert np.abs(out - ref).max() <= 1e-13 * scale, (h, sig, out - ref)
 
