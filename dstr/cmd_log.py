@@ -77,6 +77,20 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.csv and a.n:
         write_csv(args.csv, sys_, a, V)
         summary["csv"] = args.csv
+    if getattr(args, "latency_trace", None):
+        from recording.report import latency_trace
+        from plant_sim.trace_file import write_trace
+
+        try:
+            cols = latency_trace(L, cfg)
+        except ValueError as exc:
+            raise ConfigError(f"--latency-trace: {exc}") from None
+        try:
+            write_trace(args.latency_trace, cols)
+        except OSError as exc:
+            raise ConfigError(f"--latency-trace: cannot write {args.latency_trace!r}: {exc.strerror}") from None
+        summary["latency_trace"] = {"path": args.latency_trace, "samples": len(cols["jitter_s"]),
+                                    "act_lost": int(sum(cols["act_lost"]))}
     if args.plots and a.n:
         summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), summary["run"].get("run_id") or args.log)
     emit(summary, args.json, lambda: report_text(summary))

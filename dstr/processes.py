@@ -225,7 +225,7 @@ def make_plant_service(cfg, transport, run_id):
         return RealtimePlant(sys_.plant, cfg.simulation.h, cfg.simulation.tau, cfg.plant.x0, transport,
                              run_tag_for(run_id), run_samples(cfg), timeout_periods=cfg.run.timeout_periods,
                              startup_timeout_s=cfg.run.startup_timeout_s, loss_action=cfg.run.loss_action,
-                             x_bound=cfg.limits.x_bound, **_window(cfg))
+                             x_bound=cfg.limits.x_bound, effects=sys_.effects, **_window(cfg))
     if sys_.effects.any() or sys_.trace is not None:
         from plant_sim.augmented import EffectPlant
 

@@ -6,7 +6,10 @@ controller knows the sample instants); it applies each actuation at the moment i
 injected latency ``tau`` from the config, and integrates exactly (matrix
 exponentials of the ZOH helper) between these events. So the latency the
 loop experiences is the real one of the bus and the operating system, plus
-what the config adds on purpose.
+what the config adds on purpose. The sensor, actuator and plant effects of
+the config apply (noise and quantum on what is published, quantum and
+saturation on what is applied, the disturbance and actuator dynamics as
+augmented states); the network's jitter and loss are the real ones.
 
 Loss of the controller (no actuation for ``timeout_periods`` periods after
 the first one) puts the input in the safe state (hold or zero), publishes
@@ -31,6 +34,8 @@ from bus.transport import Channel
 from controller.clock import grid_start
 from controller.realtime import FrozenGC
 from controller.zoh import zoh, zoh_advance
+from plant_sim.augmented import augment
+from plant_sim.effects import Effects, actuate, effect_coefficients, sense, stream_keys
 from plant_sim.plant import Plant
 from controller.ring import unroll
 
@@ -43,11 +48,12 @@ class RealtimePlantResult:
     Attributes
     ----------
     x : (N+1, 2) ndarray
-        Exact state at t_k = k h.
+        Exact plant state at t_k = k h (the measurement published adds the sensor's effects).
     meas_send_ns : (N+1,) int64 ndarray
         When measurement k was sent (ns since the epoch).
     events : (M, 4) ndarray
-        Applied actuations: [apply time (s, plant clock), u, measurement time it answers (s),
+        Applied actuations: [apply time (s, plant clock), u applied (after the actuator's quantum
+        and saturation), measurement time it answers (s),
         sensor-to-actuator latency (s) = arrival - measurement time].
     first : int
         Sample of row 0 of ``x`` and ``meas_send_ns`` (0 unless a window wrapped).
@@ -112,14 +118,21 @@ class RealtimePlant:
 
     def __init__(self, plant: Plant, h: float, tau: float, x0, transport, run_tag: int, n_samples: int,
                  timeout_periods: int = 3, startup_timeout_s: float = 30.0, loss_action: str = "hold",
-                 x_bound: float = 1e6, window: int | None = None, until_stopped: bool = False) -> None:
+                 x_bound: float = 1e6, window: int | None = None, until_stopped: bool = False,
+                 effects: Effects | None = None) -> None:
         self.x_bound = float(x_bound)
         self.until_stopped = bool(until_stopped)
-        self.A = plant.A
-        self.B = plant.B
+        fx = effects if effects is not None else Effects()
+        # sensor, actuator and plant effects apply as configured; the network's are the real ones
+        ap = augment(plant, fx, x0)
+        self.A = ap.A
+        self.B = ap.B
+        self.ec = effect_coefficients(fx)
+        self.keys = stream_keys(fx.seed)
+        self._tn = np.zeros((1, 2))
         self.h = float(h)
         self.tau = float(tau)
-        self.x0 = np.asarray(x0, dtype=float).copy()
+        self.x0 = ap.z0.copy()
         self.tr = transport
         self.tag = int(run_tag)
         self.N = int(n_samples)
@@ -161,6 +174,8 @@ class RealtimePlant:
         """Compile (or load from numba's cache) the per-event exponential before the run is
         announced ready."""
         zoh_advance(self.A, self.B, np.zeros(len(self.B)), 0.0, 0.5 * self.h)
+        sense(self.ec, self.keys, self._tn, 0, 0.0, 0.0)
+        actuate(self.ec, 0.0)
 
     def run(self) -> RealtimePlantResult:
         # A collection of the interpreter's heap (numpy, scipy, zenoh) stops this process for
@@ -232,7 +247,7 @@ class RealtimePlant:
                     if first_act is None:
                         first_act = arrival
                     last_act = arrival
-                    pending.append((max(arrival + self.tau, t_last), msg.u, msg.t, arrival - msg.t))
+                    pending.append((max(arrival + self.tau, t_last), actuate(self.ec, msg.u), msg.t, arrival - msg.t))
                 continue
             if t_apply <= t_meas and t_apply <= now:
                 ta, u, tm, lat = pending.popleft()
@@ -256,10 +271,11 @@ class RealtimePlant:
                     message = (f"plant: state diverged at t = {t_meas:.3f} s: |x| passed limits.x_bound = "
                                f"{self.x_bound:g} (or is not finite)")
                     break
-                self.x[k % W] = x
+                self.x[k % W] = x[0:2]
+                y1, y2 = sense(self.ec, self.keys, self._tn, k, x[0], x[1])
                 send_ns = time.time_ns()
                 self.meas_send_ns[k % W] = send_ns
-                pack_measurement_into(self._buf, 0, self.tag, k, send_ns, t_meas, float(x[0]), float(x[1]), u_cur)
+                pack_measurement_into(self._buf, 0, self.tag, k, send_ns, t_meas, y1, y2, u_cur)
                 self.tr.send(Channel.MEAS, self._buf)
                 k += 1
                 if k > N:

@@ -11,7 +11,7 @@ from recording.mcaplog import LogArrays, LogData, log_arrays
 from study.metrics import closed_loop_metrics
 from study.system import build_system
 
-__all__ = ["latency_stats", "report_log", "report_text", "write_csv", "write_plots", "END_STATUS_NAMES"]
+__all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "END_STATUS_NAMES"]
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -58,6 +58,39 @@ def _hops(a: LogArrays) -> dict:
         out["controller_to_plant"] = latency_stats(prev - T["prev_act_send"])
         out["sensor_to_actuator"] = latency_stats(prev - T["prev_meas_send"])
     return out
+
+
+def latency_trace(L: LogData, cfg) -> dict:
+    """A real-time run's timing as trace columns for the lockstep loop (:mod:`plant_sim.trace_file`).
+
+    Row k: ``jitter_s`` = the latency the bus and the operating system added to actuation k
+    (its arrival at the plant minus t_k, from ``/dstr/applied``), so that a lockstep run with
+    the same ``simulation.tau`` applies u_k at t_k + tau + jitter_s[k], as the real-time plant
+    did; ``act_lost`` = 1 where no actuation answering sample k was applied (lost, late or
+    skipped), with jitter 0. Rows k = 0..N of the run's config.
+
+    Raises
+    ------
+    ValueError
+        The log is not of a real-time run, or holds no applied actuation.
+    """
+    if L.run.get("mode") != "realtime":
+        raise ValueError(f"the log is of a {L.run.get('mode')!r} run; the latencies come from a real-time run's "
+                         "/dstr/applied channel")
+    ev = L.messages.get("applied", [])
+    if not ev:
+        raise ValueError("the log holds no applied actuation (/dstr/applied)")
+    h = cfg.simulation.h
+    ks = [int(round(e["t_meas"] / h)) for e in ev]
+    T = cfg.simulation.duration
+    n = int(round(T / h)) + 1 if np.isfinite(T) else max(ks) + 1  # a run until stopped: up to its last sample
+    jit = np.zeros(n)
+    lost = np.ones(n)
+    for e, k in zip(ev, ks):
+        if 0 <= k < n and lost[k] == 1.0:  # the first actuation applied for sample k
+            jit[k] = max(0.0, float(e["latency_s"]))
+            lost[k] = 0.0
+    return {"jitter_s": jit, "act_lost": lost}
 
 
 def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarray]:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from plant_sim.effects import Effects, Loss
+from plant_sim.effects import Loss
 from study.montecarlo import EffectPoint, boundary_tau_random, mean_ci
 from study.sampled import Lane, run_batch
 from study.sweep import continuous_reference

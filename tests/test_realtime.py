@@ -380,3 +380,48 @@ def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(seed_cfg, tmp_pa
             if role == "controller" and tid == pids["controller"]:
                 continue
             assert cpus == allowed - loop, f"{role} thread {tid} may run on {sorted(cpus)}: {tasks}"
+
+
+def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_replays_in_lockstep(
+        seed_cfg, tmp_path):
+    """Real time: noise and quantum on what is published, quantum and saturation on what is
+    applied, the actuator dynamics in the plant; `dstr report --latency-trace` then gives the
+    lockstep loop the timing the real bus had."""
+    import json
+
+    from dstr.config import config_from_dict, config_to_dict, validate
+    from recording.mcaplog import read_log
+    from tests.conftest import dstr_main
+
+    d = config_to_dict(with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=2.0))
+    d["run"]["timeout_periods"] = 3000  # a busy suite must not make this a lost peer
+    d["sensor"].update(noise_sigma=[0.002, 0.002], quantum=[0.001, 0.001])
+    d["actuator"].update(quantum=0.01, u_min=-0.5, u_max=0.5)
+    d["plant"]["actuator_dynamics"].update(wa=30.0, za=0.7)
+    d["disturbance"].update(d0=0.05)
+    cfg = config_from_dict(d)
+    validate(cfg)
+    log = tmp_path / "rt-fx.mcap"
+    o = run(cfg, record=True, log=str(log))
+    assert o.status == "complete", (o.status, o.messages)
+    L = read_log(log)
+    y = np.array([[m["x1"], m["x2"]] for m in L.messages["meas"]])
+    assert y.shape[0] > 100 and np.abs(y / 0.001 - np.rint(y / 0.001)).max() < 1e-6  # on the sensor's grid
+    ev = np.asarray(o.plant["events"])
+    u = ev[:, 1]
+    assert np.abs(u).max() <= 0.5 and np.abs(u / 0.01 - np.rint(u / 0.01)).max() < 1e-6  # quantised, saturated
+    assert (np.abs(u) == 0.5).any()  # the saturation bound was reached
+    x = np.asarray(o.plant["x"])[: y.shape[0]]
+    assert not np.array_equal(x, y)  # the plant's own state is not what it published
+    trace = tmp_path / "latency.csv"
+    r = dstr_main("report", log, "--latency-trace", trace, "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)["latency_trace"]
+    assert info["samples"] == 2001
+    lock = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, mode="lockstep"),
+                               network=dataclasses.replace(cfg.network, trace=str(trace)),
+                               transport=dataclasses.replace(cfg.transport, kind="inproc"))
+    validate(lock)
+    o2 = run(lock, record=False)
+    assert o2.status == "complete", o2.messages
+    assert o2.plant["effects"]["act_lost"] == info["act_lost"]
