@@ -408,6 +408,12 @@ class EffectPlant:
             schedule(self.apc, self.ec, self.ring, self.k, u_k, self._jit)
         self.skip()
 
+    def finish(self, u_N: float) -> None:
+        """Actuation N arrived: nothing to integrate (the run ends at t_N), but a loss of it is
+        counted, as the in-process lane counts it."""
+        if self._a_lost:
+            self.act_lost += 1
+
     def skip(self) -> None:
         """Integrate interval k with no actuation k (measurement k was lost)."""
         advance(self.apc, self.table, self.z, self.ring, self.aps, self.k, self.m_lo, self.m_hi, self.ev, self.tmp)

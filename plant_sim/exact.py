@@ -155,3 +155,6 @@ class ExactPlant:
     def counters(self) -> dict:
         """Effects counted: none."""
         return {}
+
+    def finish(self, u_N: float) -> None:
+        """Actuation N arrived: nothing to integrate (the run ends at t_N)."""

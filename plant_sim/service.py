@@ -289,6 +289,8 @@ class PlantService:
             steps = k + 1
             if k < self.N:
                 p.step(u_k)
+            else:
+                p.finish(u_k)  # actuation N acts on nothing, but a loss of it is counted
         wall = time.perf_counter() - t_start if t_start is not None else 0.0
         if status == "complete":
             self._send_end(self.N + 1, END_COMPLETE)

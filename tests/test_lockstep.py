@@ -190,3 +190,26 @@ def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transp
     assert L.lost_measurements() == lost
     rp = dstr_main("replay", log)
     assert rp.returncode == 0 and "replay OK: 2001 samples" in rp.stdout, rp.stdout + rp.stderr
+
+
+def test_losses_at_the_last_samples_count_alike_in_lockstep_and_in_process(seed_cfg, tmp_path):
+    """Actuation N lost, measurement N - 1 lost: the plant simulator counts and records them as
+    the in-process lane does."""
+    from plant_sim.trace_file import write_trace
+
+    cfg = with_overrides(seed_cfg, transport="inproc", duration=1.0)
+    n = 1001
+    act, meas = np.zeros(n), np.zeros(n)
+    act[[3, n - 1]] = 1.0
+    meas[[7, n - 2]] = 1.0
+    write_trace(tmp_path / "t.csv", {"act_lost": act, "meas_lost": meas})
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, trace=str(tmp_path / "t.csv")))
+    ref = run_single(build_system(cfg))
+    o = run(cfg, record=False)
+    assert o.status == "complete", o.messages
+    assert o.plant["effects"] == ref.counters == {"meas_lost": 2, "act_lost": 2, "stale": 0}
+    assert o.controller["held"] == 2
+    for name, a, b in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta)):
+        assert np.array_equal(a, b), name
