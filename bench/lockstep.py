@@ -4,7 +4,7 @@ step's time goes.
 Usage::
 
     python bench/lockstep.py [--json] [--duration S] [--repeat R] [--transports inproc,zenoh,can]
-                             [--waits block,spin]
+                             [--waits block,spin] [--effects]
 
 The seed config (h = 1 ms, 40 s: 40,001 lockstep steps) runs with the plant and the
 controller as separate processes (inproc: two threads) and no recorder, once per plant
@@ -19,6 +19,11 @@ receive), controller (receive -> actuation send: decode, kernel, encode, two sen
 on the wire (controller send -> plant receive) and plant (receive -> next measurement send:
 decode, exact step, encode). Everything stays on loopback and every run is bounded by the
 services' timeouts.
+
+``--effects`` also runs every configuration with every effect on (:data:`EFFECTS_ON`: jitter,
+both losses, sensor noise and quantum, actuator quantum and saturation, a disturbance, actuator
+dynamics), interleaved with the plain runs, and reports the ratio of the medians. Steps per second
+count every sample, lost measurements included (the plant does not wait for those).
 """
 
 from __future__ import annotations
@@ -45,6 +50,32 @@ __all__ = ["main", "lockstep_rate", "raw_roundtrip", "breakdown"]
 ROOT = Path(__file__).resolve().parent.parent
 HOPS = ("meas_wire_us", "controller_us", "act_wire_us", "plant_us")
 
+#: every effect at once (the config sections of docs/effects.md)
+EFFECTS_ON = {
+    "network": {"seed": 5, "jitter": "uniform", "jitter_max": 0.0015, "meas_loss": {"p": 0.05},
+                "act_loss": {"p_gb": 0.05, "p_bg": 0.3, "loss_bad": 0.7}},
+    "sensor": {"noise_sigma": [0.002, 0.004], "quantum": [0.001, 0.001]},
+    "actuator": {"quantum": 0.01, "u_min": -3.0, "u_max": 3.0},
+    "disturbance": {"d0": 0.1, "d1": 0.3, "w_d": 2.5, "phase": 0.4},
+    "plant": {"actuator_dynamics": {"wa": 15.0, "za": 0.6}},
+}
+
+
+def with_effects(cfg):
+    """``cfg`` with :data:`EFFECTS_ON`."""
+    from dstr.config import config_from_dict, config_to_dict, validate
+
+    d = config_to_dict(cfg)
+    for section, values in EFFECTS_ON.items():
+        for k, v in values.items():
+            if isinstance(v, dict):
+                d[section][k].update(v)
+            else:
+                d[section][k] = v
+    out = config_from_dict(d)
+    validate(out)
+    return out
+
 
 def breakdown(plant: dict, controller: dict) -> dict:
     """Median and p99 [µs] of each hop of a lockstep step, from the services' timestamps."""
@@ -64,10 +95,13 @@ def breakdown(plant: dict, controller: dict) -> dict:
 
 
 def lockstep_rate(transport: str, duration: float, record: bool = False, log_dir: str | None = None,
-                  wait: str | None = None) -> dict:
-    """One lockstep run of the seed config; returns steps, steps/s, the log and the breakdown."""
+                  wait: str | None = None, effects: bool = False) -> dict:
+    """One lockstep run of the seed config (``effects``: with :data:`EFFECTS_ON`); returns steps,
+    steps/s, the log and the breakdown."""
     cfg = with_overrides(load_config(ROOT / "configs" / "default.toml"), transport=transport, duration=duration,
                          log_dir=log_dir, lockstep_wait=wait)
+    if effects:
+        cfg = with_effects(cfg)
     o = run(cfg, record=record)
     if o.status != "complete":
         raise RuntimeError(f"{transport} run failed: {o.status} {o.messages}")
@@ -98,6 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--transports", default="inproc,zenoh,can")
     ap.add_argument("--waits", default="block,spin", help="plant wait modes to run (run.lockstep_wait)")
     ap.add_argument("--roundtrips", type=int, default=5000)
+    ap.add_argument("--effects", action="store_true", help="also run with every effect on, interleaved")
     args = ap.parse_args(argv)
     waits = [w for w in args.waits.split(",") if w]
     rows = {}
@@ -110,7 +145,17 @@ def main(argv=None) -> int:
             row[f"raw_{wait}_rtt_p50_us"] = statistics.median(r["rtt_p50_s"] for r in rts) * 1e6
             row[f"raw_{wait}_rtt_p99_us"] = statistics.median(r["rtt_p99_s"] for r in rts) * 1e6
         for wait in waits:
-            runs = [lockstep_rate(tr, args.duration, wait=wait) for _ in range(args.repeat)]
+            runs, fx_runs = [], []
+            for _ in range(args.repeat):
+                runs.append(lockstep_rate(tr, args.duration, wait=wait))
+                if args.effects:
+                    fx_runs.append(lockstep_rate(tr, args.duration, wait=wait, effects=True))
+            if fx_runs:
+                fx_rates = [r["steps_per_s"] for r in fx_runs]
+                row[f"lockstep_{wait}_effects_steps_per_s"] = statistics.median(fx_rates)
+                row[f"lockstep_{wait}_effects_runs"] = [round(r, 1) for r in fx_rates]
+                row[f"ratio_{wait}_effects_to_plain"] = (statistics.median(fx_rates)
+                                                         / statistics.median(r["steps_per_s"] for r in runs))
             rates = [r["steps_per_s"] for r in runs]
             med = sorted(runs, key=lambda r: r["steps_per_s"])[len(runs) // 2]
             row[f"lockstep_{wait}_steps_per_s"] = statistics.median(rates)
@@ -128,6 +173,11 @@ def main(argv=None) -> int:
         print(f"{tr:<9} {r['raw_block_roundtrips_per_s']:>14,.0f} {r['raw_spin_roundtrips_per_s']:>13,.0f} "
               + " ".join(f"{r[f'lockstep_{w}_steps_per_s']:>22,.0f}" for w in waits)
               + f" {r['ratio_to_raw_spin']:>13.2f}")
+    if args.effects:
+        print("\nevery effect on, interleaved with the runs above (median steps/s, ratio to plain)")
+        for tr, r in rows.items():
+            print(f"{tr:<9} " + "  ".join(f"{w}: {r[f'lockstep_{w}_effects_steps_per_s']:,.0f} "
+                                          f"({r[f'ratio_{w}_effects_to_plain']:.3f})" for w in waits))
     print("\nwhere a step goes (median run), p50 / p99 [us]")
     print(f"{'transport':<9} {'wait':<6} " + " ".join(f"{h[:-3]:>16}" for h in HOPS))
     for tr, r in rows.items():
