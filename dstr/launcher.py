@@ -559,12 +559,44 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
             time.sleep(0.02)
         rec.wait(timeout=10)
         if why is not None and result is not None:  # the run's messages show the recorder's stderr
+            err = result.with_name("record.err")
             try:
-                with open(result.with_name("record.err"), "a") as f:
-                    f.write(f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n")
+                site = stall_site(err.read_text(errors="replace"))
+            except OSError:
+                site = ""
+            try:
+                with open(err, "a") as f:
+                    f.write(f"dstr run: the recorder {why}: killed (its log keeps what it flushed)"
+                            + (f"; its main thread was at {site}" if site else "") + "\n")
             except OSError:
                 pass
     return rec.returncode
+
+
+def stall_site(err: str) -> str:
+    """Where the recorder's main thread was, from the last faulthandler dump in its stderr:
+    ``"recorder.py:210 in run_recorder <- ..."``, innermost frames first (the three innermost
+    and the innermost of dstr's own); '' without a dump."""
+    blocks = err.split("Thread 0x")
+    for b in reversed(blocks[1:]):
+        frames = [ln.strip() for ln in b.splitlines()[1:] if ln.strip().startswith("File ")]
+        if not any("recorder.py" in f for f in frames):
+            continue
+
+        def short(f: str) -> str:
+            # 'File "/x/recording/recorder.py", line 210 in run_recorder' -> 'recorder.py:210 in run_recorder'
+            try:
+                path, rest = f[len('File "'):].split('", line ', 1)
+                line, _, func = rest.partition(" in ")
+                return f"{path.rsplit('/', 1)[-1]}:{line} in {func}"
+            except ValueError:
+                return f
+        sites = [short(f) for f in frames[:3]]
+        own = next((short(f) for f in frames if "/site-packages/" not in f and "/lib/python" not in f), None)
+        if own and own not in sites:
+            sites.append(f"... {own}")
+        return " <- ".join(sites)
+    return ""
 
 
 def _log_completeness(plant: dict | None, ctrl: dict | None, rec: dict | None, msgs: dict) -> tuple[bool, dict]:

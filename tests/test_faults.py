@@ -233,10 +233,18 @@ def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why
     result = tmp_path / "record.npz"
     if case == "not_closing":
         result.write_bytes(b"done")  # it has finalised its log: only its bus close is left
-    # ignores the SIGINT that asks it to finalise, and writes nothing
-    p = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGINT, "
-                          "signal.SIG_IGN); print('up', flush=True); time.sleep(60)"],
-                         stdout=subprocess.PIPE, text=True)
+    # ignores the SIGINT that asks it to finalise, and writes nothing; its stall trace (as the
+    # recorder arms one) goes to its stderr file
+    script = tmp_path / "recorder.py"
+    script.write_text("import faulthandler, signal, time\n"
+                      "def drain():\n"
+                      "    faulthandler.dump_traceback_later(0.1, exit=False)\n"
+                      "    print('up', flush=True)\n"
+                      "    time.sleep(60)\n"
+                      "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                      "drain()\n")
+    err = open(tmp_path / "record.err", "w")
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         assert p.stdout.readline() == "up\n"
         t0 = time.monotonic()
@@ -245,12 +253,16 @@ def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why
     finally:
         p.kill()
         p.wait()
+        err.close()
     assert code == -signal.SIGKILL
     bound = 0.5 if case == "stalled" else 0.3
     assert bound <= waited < bound + 10.0, waited
     why = {"stalled": "wrote nothing for 0.5 s after its stop",
            "not_closing": "had not closed its bus 0.3 s after finalising its log"}[case]
-    assert (tmp_path / "record.err").read_text() == f"dstr run: the recorder {why}: killed (its log keeps what it flushed)\n"
+    last = (tmp_path / "record.err").read_text().splitlines()[-1]
+    # the reason, and where the recorder's main thread was (its innermost frames, from the dump)
+    assert last == (f"dstr run: the recorder {why}: killed (its log keeps what it flushed); its main thread "
+                    "was at recorder.py:5 in drain <- recorder.py:7 in <module>"), last
 
 
 # --- bad frames injected into running lockstep runs ------------------------------------------
