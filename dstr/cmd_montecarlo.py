@@ -19,7 +19,8 @@ from pathlib import Path
 
 from dstr.config import ConfigError
 from dstr.output import EXIT_OK
-from study.montecarlo import DIVERGED_LIMIT, EffectPoint, boundary_tau_random, grid_points, run_points
+from study.montecarlo import (DIVERGED_LIMIT, EffectPoint, boundary_h_random, boundary_tau_random, grid_points,
+                              run_points)
 from study.sweep import check_grid, clean_json
 from study.system import build_system, n_samples
 
@@ -31,8 +32,10 @@ MC_CSV_COLUMNS = ("h", "tau", "jitter", "meas_loss", "act_loss", "noise", "seeds
                   "max_dV_mean", "max_dV_lo95", "max_dV_hi95", "gain_error_mean", "gain_error_lo95",
                   "gain_error_hi95", "meas_lost_mean", "act_lost_mean", "stale_mean")
 
-#: Most effect-level combinations that get a tau boundary (each is a scan and a bisection).
+#: Most effect-level combinations that get boundaries (each is two scans and two bisections).
 MAX_BOUNDARY_COMBOS = 16
+#: The h scan of the h boundary starts here [s] (the sweep's boundary scans start at 1 ms too).
+H_SCAN_MIN = 1.0e-3
 
 
 def _row(d: dict) -> list:
@@ -68,16 +71,18 @@ def format_mc_table(points: list[dict], boundaries: list[dict], seeds: int, dura
     for b in boundaries:
         levels = ", ".join(f"{k} {v:g}" for k, v in b.items() if k in ("jitter", "meas_loss", "act_loss", "noise")
                            and v is not None) or "the config's effects"
-        if b["tau"] is None:
-            lines.append(f"boundary at h = {b['h'] * 1e3:g} ms ({levels}): over {DIVERGED_LIMIT:.0%} diverged already "
-                         "at tau = 0")
+        var = b["variable"]
+        fixed = "h" if var == "tau" else "tau"
+        at = f"{var} boundary at {fixed} = {b[fixed] * 1e3:g} ms ({levels})"
+        if b[var] is None:
+            lines.append(f"{at}: over {DIVERGED_LIMIT:.0%} diverged already at the scan's start, "
+                         f"{var} = {b['first_over'] * 1e3:g} ms")
         elif b["first_over"] is None:
-            lines.append(f"boundary at h = {b['h'] * 1e3:g} ms ({levels}): at most {DIVERGED_LIMIT:.0%} diverged up to "
-                         f"the scan's end, tau = {b['tau'] * 1e3:g} ms")
+            lines.append(f"{at}: at most {DIVERGED_LIMIT:.0%} diverged up to the scan's end, {var} = {b[var] * 1e3:g} ms")
         else:
-            lines.append(f"boundary at h = {b['h'] * 1e3:g} ms ({levels}): largest tau with at most "
-                         f"{DIVERGED_LIMIT:.0%} of {b['seeds']} seeds diverged {b['tau'] * 1e3:.4f} ms "
-                         f"({b['diverged_fraction_over']:.0%} at {b['first_over'] * 1e3:.4f} ms; {b['probes']} probes)")
+            lines.append(f"{at}: largest {var} with at most {DIVERGED_LIMIT:.0%} of {b['seeds']} seeds diverged "
+                         f"{b[var] * 1e3:.4f} ms ({b['diverged_fraction_over']:.0%} at {b['first_over'] * 1e3:.4f} ms; "
+                         f"{b['probes']} probes)")
     return "\n".join(lines)
 
 
@@ -120,9 +125,13 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
         if not args.no_boundaries:
             combos = list(product(*axes))[:MAX_BOUNDARY_COMBOS]
             tau_max = min(2.0, duration / 8.0)
+            h_max = min(1.0, duration / 8.0)
             for j, ml, al, n in combos:
                 p = EffectPoint(sw.boundary_tau_at_h, 0.0, j, ml, al, n)
                 boundaries.append(boundary_tau_random(sys_, p, sw.seeds, duration, tau_max, sw.boundary_tol).as_dict())
+                p = EffectPoint(H_SCAN_MIN, sw.boundary_h_at_tau, j, ml, al, n)
+                boundaries.append(boundary_h_random(sys_, p, sw.seeds, duration, H_SCAN_MIN, h_max,
+                                                    sw.boundary_tol).as_dict())
     finally:
         if bar is not None:
             bar.close()

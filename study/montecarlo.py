@@ -32,7 +32,7 @@ from study.sampled import Lane, run_batch
 from study.system import System, n_samples
 
 __all__ = ["DIVERGED_LIMIT", "EffectPoint", "PointStats", "point_effects", "run_points", "grid_points",
-           "boundary_tau_random", "RandomBoundary", "wilson", "mean_ci", "MAX_MC_LANES"]
+           "boundary_tau_random", "boundary_h_random", "RandomBoundary", "wilson", "mean_ci", "MAX_MC_LANES"]
 
 #: The diverged fraction above which a point counts as unstable (5 %).
 DIVERGED_LIMIT = 0.05
@@ -189,10 +189,11 @@ def run_points(sys: System, points: Sequence[EffectPoint], seeds: int, duration:
 
 @dataclass(frozen=True)
 class RandomBoundary:
-    """The largest latency tau (s) at sample period h at which at most 5 % of the seeds diverged."""
+    """The largest value of ``variable`` ("tau" at the point's h, or "h" at its tau) [s] at which
+    at most 5 % of the seeds diverged (``value``), and the first value probed above the limit."""
 
-    h: float
-    tau: float | None
+    variable: str
+    value: float | None
     first_over: float | None
     fraction_at: float | None
     fraction_over: float | None
@@ -200,11 +201,49 @@ class RandomBoundary:
     probes: int
     point: EffectPoint
 
+    @property
+    def h(self) -> float:
+        return self.value if self.variable == "h" else self.point.h
+
+    @property
+    def tau(self) -> float:
+        return self.value if self.variable == "tau" else self.point.tau
+
     def as_dict(self) -> dict:
-        return {"kind": "tau_random", "h": self.h, "tau": self.tau, "first_over": self.first_over,
+        fixed = "h" if self.variable == "tau" else "tau"
+        return {"kind": f"{self.variable}_random", "variable": self.variable, self.variable: self.value,
+                fixed: getattr(self.point, fixed), "first_over": self.first_over,
                 "diverged_fraction_at": self.fraction_at, "diverged_fraction_over": self.fraction_over,
                 "limit": DIVERGED_LIMIT, "seeds": self.seeds, "probes": self.probes, **{
                     k: v for k, v in self.point.as_dict().items() if k not in ("h", "tau")}}
+
+
+def _bisect_random(sys: System, point: EffectPoint, variable: str, grid: np.ndarray, seeds: int, duration: float,
+                   tol: float) -> RandomBoundary:
+    """Scan ``variable`` over ``grid``, then bisect the first crossing of the 5 % limit."""
+    probes = 0
+
+    def frac(values) -> list[float]:
+        nonlocal probes
+        pts = [dataclasses.replace(point, **{variable: float(v)}) for v in values]
+        probes += len(pts)
+        return [s.diverged_fraction for s in run_points(sys, pts, seeds, duration)]
+
+    fr = frac(grid)
+    if fr[0] > DIVERGED_LIMIT:
+        return RandomBoundary(variable, None, float(grid[0]), None, fr[0], seeds, probes, point)
+    over = next((i for i, f in enumerate(fr) if f > DIVERGED_LIMIT), None)
+    if over is None:
+        return RandomBoundary(variable, float(grid[-1]), None, fr[-1], None, seeds, probes, point)
+    lo, hi, f_lo, f_hi = float(grid[over - 1]), float(grid[over]), fr[over - 1], fr[over]
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        (f,) = frac([mid])
+        if f > DIVERGED_LIMIT:
+            hi, f_hi = mid, f
+        else:
+            lo, f_lo = mid, f
+    return RandomBoundary(variable, lo, hi, f_lo, f_hi, seeds, probes, point)
 
 
 def boundary_tau_random(sys: System, point: EffectPoint, seeds: int, duration: float, tau_max: float,
@@ -215,27 +254,12 @@ def boundary_tau_random(sys: System, point: EffectPoint, seeds: int, duration: f
     whose diverged fraction is <= 5 % and the first above it until the bracket is under
     ``tol`` (s). Each probe runs the same ``seeds`` (common random numbers).
     """
-    probes = 0
+    return _bisect_random(sys, point, "tau", np.linspace(0.0, tau_max, n_scan), seeds, duration, tol)
 
-    def frac(taus) -> list[float]:
-        nonlocal probes
-        pts = [dataclasses.replace(point, tau=float(t)) for t in taus]
-        probes += len(pts)
-        return [s.diverged_fraction for s in run_points(sys, pts, seeds, duration)]
 
-    grid = np.linspace(0.0, tau_max, n_scan)
-    fr = frac(grid)
-    if fr[0] > DIVERGED_LIMIT:
-        return RandomBoundary(point.h, None, 0.0, None, fr[0], seeds, probes, point)
-    over = next((i for i, f in enumerate(fr) if f > DIVERGED_LIMIT), None)
-    if over is None:
-        return RandomBoundary(point.h, float(grid[-1]), None, fr[-1], None, seeds, probes, point)
-    lo, hi, f_lo, f_hi = float(grid[over - 1]), float(grid[over]), fr[over - 1], fr[over]
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        (f,) = frac([mid])
-        if f > DIVERGED_LIMIT:
-            hi, f_hi = mid, f
-        else:
-            lo, f_lo = mid, f
-    return RandomBoundary(point.h, lo, hi, f_lo, f_hi, seeds, probes, point)
+def boundary_h_random(sys: System, point: EffectPoint, seeds: int, duration: float, h_min: float, h_max: float,
+                      tol: float, n_scan: int = 32) -> RandomBoundary:
+    """The h boundary of ``point`` (its tau and effect levels) under randomness: the same scan
+    and bisection over h in [h_min, h_max]. Above the first crossing the fraction need not stay
+    over the limit (the seed config has bounded islands of h); the first crossing is the boundary."""
+    return _bisect_random(sys, point, "h", np.linspace(h_min, h_max, n_scan), seeds, duration, tol)

@@ -62,6 +62,19 @@ def test_the_random_boundary_brackets_the_limit(seed_sys):
     assert (at.diverged_fraction, over.diverged_fraction) == (b.fraction_at, b.fraction_over)
 
 
+def test_the_random_h_boundary_brackets_the_limit(seed_sys):
+    from study.montecarlo import boundary_h_random
+
+    p = EffectPoint(0.001, 0.0, jitter=0.004, meas_loss=0.05)
+    b = boundary_h_random(seed_sys, p, 6, 20.0, 0.001, 0.6, tol=2e-3, n_scan=24)
+    assert b.variable == "h" and b.value is not None and 0.0 < b.first_over - b.value <= 2e-3, b
+    assert 0.2 < b.value < 0.5  # the deterministic one at tau = 0: 0.4313 s (T = 40 s)
+    at, over = run_points(seed_sys, [dataclasses.replace(p, h=b.value), dataclasses.replace(p, h=b.first_over)],
+                          6, 20.0)
+    assert at.diverged_fraction <= DIVERGED_LIMIT < over.diverged_fraction
+    assert b.as_dict()["h"] == b.value and b.as_dict()["tau"] == 0.0
+
+
 def test_dstr_sweep_with_effect_axes_writes_the_monte_carlo_files(tmp_path):
     r = dstr_main("sweep", "--config", "default", "--h", "0.005,0.01", "--tau", "0", "--jitter", "0,0.004",
                   "--meas-loss", "0,0.1", "--seeds", "4", "--duration", "4", "--out", tmp_path, "--json", "-",
@@ -75,6 +88,12 @@ def test_dstr_sweep_with_effect_axes_writes_the_monte_carlo_files(tmp_path):
     assert (tmp_path / "montecarlo.csv").read_text().count("\n") == 9
     assert sorted(p.rsplit("/", 1)[1] for p in d["plots"]) == ["mc_h.png", "mc_heatmap.png", "mc_jitter.png",
                                                               "mc_meas_loss.png"]
+    r = dstr_main("sweep", "--h", "0.01", "--tau", "0", "--jitter", "0.004", "--seeds", "2", "--duration", "40",
+                  "--out", tmp_path / "b", "--json", "-", "--no-plots")
+    assert r.returncode == 0, r.stderr
+    kinds = [(b["kind"], b["first_over"] is not None) for b in json.loads(r.stdout)["boundaries"]]
+    assert kinds == [("tau_random", True), ("h_random", True)], kinds
+    assert "tau boundary at h = 10 ms (jitter 0.004)" in r.stderr and "h boundary at tau = 0 ms" in r.stderr
     bad = dstr_main("sweep", "--meas-loss", "1.5", "--duration", "4", "--out", tmp_path)
     assert bad.returncode == 2 and "--meas-loss: sweep.meas_loss values must be in [0, 1]" in bad.stderr, bad.stderr
     bad = dstr_main("sweep", "--seeds", "0", "--duration", "4", "--out", tmp_path)
