@@ -127,7 +127,10 @@ def native_per_step(n1: int, n2: int, h: float = 0.001, timeout: float = 300.0) 
     ds = o2["steps"] - o1["steps"]
     return {"mallocs_n1": o1["mallocs"], "mallocs_n2": o2["mallocs"], "steps_n1": o1["steps"], "steps_n2": o2["steps"],
             "status": [o1["status"], o2["status"]], "h": h,
-            "allocs_per_step": (o2["mallocs"] - o1["mallocs"]) / ds if ds else None}
+            "allocs_per_step": (o2["mallocs"] - o1["mallocs"]) / ds if ds else None,
+            # a cycle the loop skipped (the CPU was taken from it) is recorded as a gap, which may
+            # allocate a few times: the count that tells a stalled run from an allocating step
+            "gaps": [o1.get("gaps"), o2.get("gaps")], "skipped": [o1.get("skipped"), o2.get("skipped")]}
 
 
 # ---- probes (run under valgrind, or with the native counter) ---------------------------------------------------------------
@@ -201,7 +204,7 @@ def _probe_loop(cycles: int, h: float = 0.004) -> dict:
         stop[0] = True
         th.join(timeout=5)
     return {"steps": res.cycles, "status": res.status, "overruns": res.overruns, "gc": res.gc_collections,
-            "mallocs": (m1 - m0) if count else None}
+            "mallocs": (m1 - m0) if count else None, "skipped": res.skipped, "gaps": len(ctrl.gaps) // 2}
 
 
 def _probe_transport(name: str, cycles: int) -> dict:
