@@ -409,7 +409,7 @@ def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_r
     d = config_to_dict(with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=2.0))
     d["run"]["timeout_periods"] = 3000  # a busy suite must not make this a lost peer
     d["sensor"].update(noise_sigma=[0.002, 0.002], quantum=[0.001, 0.001])
-    d["actuator"].update(quantum=0.01, u_min=-0.5, u_max=0.5)
+    d["actuator"].update(quantum=0.01, u_min=-0.1, u_max=0.1)
     d["plant"]["actuator_dynamics"].update(wa=30.0, za=0.7)
     d["disturbance"].update(d0=0.05)
     cfg = config_from_dict(d)
@@ -421,9 +421,15 @@ def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_r
     y = np.array([[m["x1"], m["x2"]] for m in L.messages["meas"]])
     assert y.shape[0] > 100 and np.abs(y / 0.001 - np.rint(y / 0.001)).max() < 1e-6  # on the sensor's grid
     ev = np.asarray(o.plant["events"])
-    u = ev[:, 1]
-    assert np.abs(u).max() <= 0.5 and np.abs(u / 0.01 - np.rint(u / 0.01)).max() < 1e-6  # quantised, saturated
-    assert (np.abs(u) == 0.5).any()  # the saturation bound was reached
+    # each applied input is the actuation it answers (matched by its measurement time), quantised
+    # to 0.01, then saturated to [-0.1, 0.1]; the controller asked for more than that
+    # (a measurement the controller reused is answered more than once: any of those answers)
+    raw: dict = {}
+    for a in L.messages["act"]:
+        raw.setdefault(a["t"], []).append(a["u"])
+    for u_applied, tm in ev[:, 1:3]:
+        assert u_applied in [float(np.clip(0.01 * np.rint(u / 0.01), -0.1, 0.1)) for u in raw[tm]], (u_applied, tm)
+    assert max(abs(u) for us in raw.values() for u in us) > 0.1
     x = np.asarray(o.plant["x"])[: y.shape[0]]
     assert not np.array_equal(x, y)  # the plant's own state is not what it published
     trace = tmp_path / "latency.csv"
