@@ -434,7 +434,9 @@ def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_r
     assert not np.array_equal(x, y)  # the plant's own state is not what it published
     trace = tmp_path / "latency.csv"
     r = dstr_main("report", log, "--latency-trace", trace, "--json")
-    assert r.returncode == 0, r.stderr
+    # exit 1 if the loop's first cycles ran after the plant's first samples (a slow start): the
+    # report then has no gap-free prefix from sample 0; the trace is written either way
+    assert r.returncode in (0, 1) and trace.exists(), r.stderr
     info = json.loads(r.stdout)["latency_trace"]
     assert info["samples"] == 2001
     lock = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, mode="lockstep"),
