@@ -37,24 +37,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
-def _seconds_list(text: str) -> tuple[float, ...]:
+def _float_list(text: str, what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated seconds, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
     if not vals:
         raise argparse.ArgumentTypeError("empty list")
     return vals
+
+
+def _seconds_list(text: str) -> tuple[float, ...]:
+    return _float_list(text, "seconds")
 
 
 def _number_list(text: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not vals:
-        raise argparse.ArgumentTypeError("empty list")
-    return vals
+    return _float_list(text, "numbers")
 
 
 def build_parser() -> argparse.ArgumentParser:

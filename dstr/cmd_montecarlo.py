@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 import time
 from itertools import product
-from pathlib import Path
 
 from dstr.config import ConfigError
-from dstr.output import EXIT_OK
+from dstr.output import EXIT_OK, emit_result, prepare_out
 from study.montecarlo import (DIVERGED_LIMIT, EffectPoint, boundary_h_random, boundary_tau_random, grid_points,
                               run_points)
 from study.sweep import check_grid, clean_json
@@ -91,13 +89,7 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
     sw = cfg.sweep
     duration = sw.duration
     hs, taus = check_grid(sw.h, sw.tau, duration)
-    out = Path(args.out if args.out is not None else sw.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create output directory {str(out)!r}: {exc.strerror}") from None
-    if args.json_path not in (None, "-") and not Path(args.json_path).parent.is_dir():
-        raise ConfigError(f"--json {args.json_path!r}: directory {str(Path(args.json_path).parent)!r} does not exist")
+    out = prepare_out(args, sw)
     sys_ = build_system(cfg)
     axes = [tuple(sorted(set(v))) or (None,) for v in (sw.jitter, sw.meas_loss, sw.act_loss, sw.noise)]
     points = grid_points(hs, taus, *axes)
@@ -110,8 +102,6 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
             runner, client = dask_runner(sys_, sw.dask, duration)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-    to_stdout = args.json_path == "-"
-    human_stream = sys.stderr if to_stdout else sys.stdout
     bar = None
     if sys.stderr.isatty():
         from tqdm import tqdm
@@ -153,17 +143,6 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
                       "config": args.config, "out": str(out), "csv": str(out / "montecarlo.csv"),
                       "json": str(out / "montecarlo.json"), "plots": plots, "dask": sw.dask or None,
                       "wall_s": time.perf_counter() - t_start})
-    text = json.dumps(obj, allow_nan=False, indent=1)
-    (out / "montecarlo.json").write_text(text + "\n", encoding="utf-8")
-    human = format_mc_table(rows, boundaries, sw.seeds, duration) + \
-        f"\nwrote {out / 'montecarlo.csv'}, {out / 'montecarlo.json'}" + \
-        (f", {len(plots)} plots" if plots else "") + f" ({obj['wall_s']:.2f} s)"
-    print(human, file=human_stream)
-    if to_stdout:
-        print(json.dumps(obj, allow_nan=False))
-    elif args.json_path:
-        try:
-            Path(args.json_path).write_text(text + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot write --json {args.json_path!r}: {exc.strerror}") from None
+    emit_result(args, obj, out / "montecarlo.csv", out / "montecarlo.json",
+                format_mc_table(rows, boundaries, sw.seeds, duration), len(plots))
     return EXIT_OK

@@ -19,12 +19,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import csv  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from dstr.output import EXIT_OK  # noqa: E402
+from dstr.output import EXIT_OK, emit_result, prepare_out  # noqa: E402
 from dstr.config import ConfigError, load_config, with_sweep_overrides  # noqa: E402
 from study.sweep import GridError, SweepResult, check_grid, clean_json, run_sweep  # noqa: E402
 from study.system import build_system, n_samples  # noqa: E402
@@ -118,16 +117,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return cmd_monte_carlo(args, cfg, t_start)
     duration = sw.duration if args.duration is None else args.duration
     hs, taus = check_grid(sw.h if args.h is None else args.h, sw.tau if args.tau is None else args.tau, duration)
-    out = Path(args.out if args.out is not None else sw.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create output directory {str(out)!r}: {exc.strerror}") from None
-    if args.json_path not in (None, "-") and not Path(args.json_path).parent.is_dir():
-        raise ConfigError(f"--json {args.json_path!r}: directory {str(Path(args.json_path).parent)!r} does not exist")
+    out = prepare_out(args, sw)
     sys_ = build_system(cfg)
-    to_stdout = args.json_path == "-"
-    human_stream = sys.stderr if to_stdout else sys.stdout
 
     total = sum(n_samples(duration, h) + 1 for h in hs) * len(taus)
     bar = None
@@ -153,16 +144,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                 "json": str(out / "sweep.json"), "plots": plots,
                 "wall_s": time.perf_counter() - t_start})
     obj = clean_json(obj)
-    text = json.dumps(obj, allow_nan=False, indent=1)
-    (out / "sweep.json").write_text(text + "\n", encoding="utf-8")
-    human = format_table(res) + f"\nwrote {out / 'sweep.csv'}, {out / 'sweep.json'}" + \
-        (f", {len(plots)} plots" if plots else "") + f" ({obj['wall_s']:.2f} s)"
-    print(human, file=human_stream)
-    if to_stdout:
-        print(json.dumps(obj, allow_nan=False))
-    elif args.json_path:
-        try:
-            Path(args.json_path).write_text(text + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot write --json {args.json_path!r}: {exc.strerror}") from None
+    emit_result(args, obj, out / "sweep.csv", out / "sweep.json", format_table(res), len(plots))
     return EXIT_OK
+
