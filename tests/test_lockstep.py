@@ -122,32 +122,12 @@ def test_socketcan_config_runs_where_vcan0_exists():
     assert np.array_equal(o.x, ref.x) and np.array_equal(o.u, ref.u)
 
 
-#: every effect at once (tests/test_effects.py checks each against solve_ivp in process)
-EFFECTS_ON = {
-    "network": {"seed": 5, "jitter": "uniform", "jitter_max": 0.0015, "meas_loss": {"p": 0.05},
-                "act_loss": {"p_gb": 0.05, "p_bg": 0.3, "loss_bad": 0.7}},
-    "sensor": {"noise_sigma": [0.002, 0.004], "quantum": [0.001, 0.001]},
-    "actuator": {"quantum": 0.01, "u_min": -3.0, "u_max": 3.0},
-    "disturbance": {"d0": 0.1, "d1": 0.3, "w_d": 2.5, "phase": 0.4},
-    "plant": {"actuator_dynamics": {"wa": 15.0, "za": 0.6}},
-}
-
-
 def effects_cfg(seed_cfg, **over):
-    """The seed config with :data:`EFFECTS_ON` (2 s, tau = 1.3 ms), as a TOML file would give it."""
-    from dstr.config import config_from_dict, config_to_dict, validate
+    """The seed config with every effect on (bench/lockstep.py's EFFECTS_ON; tests/test_effects.py
+    checks each against solve_ivp in process), 2 s, tau = 1.3 ms."""
+    from bench.lockstep import with_effects
 
-    d = config_to_dict(seed_cfg)
-    for section, values in EFFECTS_ON.items():
-        for k, v in values.items():
-            if isinstance(v, dict):
-                d[section][k].update(v)
-            else:
-                d[section][k] = v
-    d["simulation"].update(duration=2.0, tau=0.0013)
-    cfg = config_from_dict(d)
-    validate(cfg)
-    return with_overrides(cfg, **over)
+    return with_overrides(with_effects(with_overrides(seed_cfg, duration=2.0, tau=0.0013)), **over)
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
