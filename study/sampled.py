@@ -18,9 +18,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from controller.command import command_value
 from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_hold, kernel_step
@@ -225,80 +227,62 @@ def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys,
 
 
 @njit(cache=True, nogil=True)
-def _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
-                EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy):
-    """Lane i of a batch: pick its rows and run the shared lane function."""
-    j = REFIDX[i]
-    use = j >= 0
-    jj = j if use else 0
-    q = RIDX[i]
-    tab = q >= 0
-    qq = q if tab else 0
-    s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
-                     GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
-    STEPS[i] = s
-    DIV[i] = d
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _run_lanes(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
+def _run_lanes(lo, hi, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
                EREF, REFIDX, ACC, FIN, STEPS, DIV):
+    """Lanes lo..hi-1 of a batch, each its rows through the shared lane function (one call
+    level: every level numba compiles re-optimises its callees, seconds per level)."""
     dummy = np.zeros((1, _NREC))
-    for i in prange(C.shape[0]):
-        _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
-                    EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy)
+    for i in range(lo, hi):
+        j = REFIDX[i]
+        use = j >= 0
+        jj = j if use else 0
+        q = RIDX[i]
+        tab = q >= 0
+        qq = q if tab else 0
+        s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
+                         GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
+        STEPS[i] = s
+        DIV[i] = d
 
 
 @njit(cache=True, nogil=True)
-def _run_lanes_serial(C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
-                      EREF, REFIDX, ACC, FIN, STEPS, DIV):
+def _run_lanes_fx(lo, hi, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal,
+                  tn, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV):
+    """:func:`_run_lanes` for lanes with effects."""
     dummy = np.zeros((1, _NREC))
-    for i in range(C.shape[0]):
-        _batch_lane(i, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
-                    EREF, REFIDX, ACC, FIN, STEPS, DIV, dummy)
+    for i in range(lo, hi):
+        j = REFIDX[i]
+        use = j >= 0
+        jj = j if use else 0
+        q = RIDX[i]
+        tab = q >= 0
+        qq = q if tab else 0
+        s, d = _run_lane_fx(C[i], ST[i], APC[i], TABLES[TIDX[i]], Z[i], RING[i], APS[i], EV[i], TMP[i], MLO[i],
+                            MHI[i], EC[i], KEYS[i], GST[i], tj, tml, tal, tn, ck, cp, RTAB[qq], tab, NN[i], H[i], P,
+                            GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, False)
+        STEPS[i] = s
+        DIV[i] = d
 
 
-@njit(cache=True, nogil=True)
-def _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
-                   ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV,
-                   dummy):
-    j = REFIDX[i]
-    use = j >= 0
-    jj = j if use else 0
-    q = RIDX[i]
-    tab = q >= 0
-    qq = q if tab else 0
-    s, d = _run_lane_fx(C[i], ST[i], APC[i], TABLES[TIDX[i]], Z[i], RING[i], APS[i], EV[i], TMP[i], MLO[i], MHI[i],
-                        EC[i], KEYS[i], GST[i], tj, tml, tal, tn, ck, cp, RTAB[qq], tab, NN[i], H[i], P, GINV[i],
-                        ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, False)
-    STEPS[i] = s
-    DIV[i] = d
+def _over_blocks(fn, bounds: list[int], *args) -> None:
+    """``fn(lo, hi, *args)`` for each block [lo, hi) of ``bounds``, one thread per block.
 
-
-@njit(cache=True, nogil=True, parallel=True)
-def _run_lanes_fx(C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
-                  ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV):
-    dummy = np.zeros((1, _NREC))
-    for i in prange(C.shape[0]):
-        _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
-                       ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS,
-                       DIV, dummy)
-
-
-@njit(cache=True, nogil=True)
-def _run_lanes_fx_serial(C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal,
-                         tn, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT,
-                         STEPS, DIV):
-    dummy = np.zeros((1, _NREC))
-    for i in range(C.shape[0]):
-        _batch_lane_fx(i, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, MHI, EC, KEYS, GST, tj, tml, tal, tn,
-                       ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS,
-                       DIV, dummy)
+    The lane functions release the interpreter lock (``nogil``) and each block writes only its
+    own rows, so the threads run in parallel. Python threads rather than numba's ``prange``:
+    the same speed for blocks this coarse, without a parallel variant to compile (13 s a cold
+    cache) or a threading layer to start."""
+    blocks = list(zip(bounds, bounds[1:]))
+    if len(blocks) == 1:
+        fn(blocks[0][0], blocks[0][1], *args)
+        return
+    with ThreadPoolExecutor(len(blocks), thread_name_prefix="dstr-lanes") as ex:
+        for f in [ex.submit(fn, lo, hi, *args) for lo, hi in blocks]:
+            f.result()
 
 
 #: Batches smaller than this many samples (or of one lane) run on the calling
-#: thread: a parallel region costs more than it saves there, and far more when
-#: the other core is busy (an OpenMP barrier then waits for a descheduled thread).
+#: thread: starting threads costs more than it saves there, and far more when
+#: the other core is busy (the batch then waits for a descheduled thread).
 SERIAL_MAX_SAMPLES = 200_000
 
 
@@ -519,23 +503,26 @@ def _fx_state(W: int, lanes: int | None = None):
     return ring, aps, np.zeros(pre + (W, 2)), np.zeros(pre + (3 * NZ_MAX,)), np.zeros(pre + (2,))
 
 
-def _balanced_order(cost: np.ndarray, n_threads: int) -> np.ndarray:
-    """A lane order under which numba's static split of ``prange`` balances the work.
+def _balanced_blocks(cost: np.ndarray, n_threads: int) -> tuple[np.ndarray, list[int]]:
+    """A lane order and its block bounds that give every thread about the same work.
 
-    prange hands each thread one contiguous block of (about) L / n_threads
-    iterations. Dealing the lanes, most expensive first, in a snake over
-    n_threads groups and concatenating the groups gives every block about
-    the same total cost. The order does not change any lane's numbers.
+    Dealing the lanes, most expensive first, in a snake over ``n_threads`` groups and
+    concatenating the groups gives contiguous blocks of about the same total cost. Returns the
+    order and the bounds ``[0, b1, ..., L]`` of its blocks. The order changes no lane's numbers.
     """
     L = cost.shape[0]
-    if n_threads <= 1 or L <= n_threads:
-        return np.arange(L)
+    if n_threads <= 1 or L <= 1:
+        return np.arange(L), [0, L]
+    n = min(n_threads, L)
     by_cost = np.argsort(-cost, kind="stable")
-    groups: list[list[int]] = [[] for _ in range(n_threads)]
+    groups: list[list[int]] = [[] for _ in range(n)]
     for pos, i in enumerate(by_cost):
-        rnd, j = divmod(pos, n_threads)
-        groups[j if rnd % 2 == 0 else n_threads - 1 - j].append(int(i))
-    return np.array([i for g in groups for i in g], dtype=np.int64)
+        rnd, j = divmod(pos, n)
+        groups[j if rnd % 2 == 0 else n - 1 - j].append(int(i))
+    bounds = [0]
+    for g in groups:
+        bounds.append(bounds[-1] + len(g))
+    return np.array([i for g in groups for i in g], dtype=np.int64), bounds
 
 
 def run_batch(sys: System, lanes, duration: float | None = None,
@@ -617,14 +604,15 @@ def run_batch(sys: System, lanes, duration: float | None = None,
         EREF = np.zeros((1, 1, 2))
         REFIDX = np.full(L, -1, dtype=np.int64)
     # Balance the two (or n) threads' blocks, then undo the permutation.
-    order = _balanced_order(NN.astype(float), numba.get_num_threads())
+    order, bounds = _balanced_blocks(NN.astype(float), numba.get_num_threads())
     ACC = np.zeros((L, ACC_SIZE))
     FIN = np.zeros((L, 7))
     STEPS = np.zeros(L, dtype=np.int64)
     DIV = np.zeros(L, dtype=np.bool_)
     o = order
     acc_o, fin_o, steps_o, div_o = ACC[o], FIN[o], STEPS[o], DIV[o]
-    serial = L == 1 or int(NN.sum()) + L < SERIAL_MAX_SAMPLES
+    if L == 1 or int(NN.sum()) + L < SERIAL_MAX_SAMPLES:
+        bounds = [0, L]  # on the calling thread
     CNT = np.zeros((L, len(FX_COUNTERS)))
     if any(builder.uses_fx(ln) for ln in lanes):
         # every lane through the effects lane (a lane without effects gives the same numbers there)
@@ -650,17 +638,15 @@ def run_batch(sys: System, lanes, duration: float | None = None,
         KEYS = np.stack([f[7] for f in fx])
         tj, tml, tal, tn = trace_arrays(sys.trace, int(NN.max()) + 1)
         z_o, ring_o, aps_o, cnt_o = Z[o], RING[o], APS[o], CNT[o]
-        runner = _run_lanes_fx_serial if serial else _run_lanes_fx
-        runner(C[o], ST[o], APC[o], TABLES, TIDX[o], z_o, ring_o, aps_o, EV[o], TMP[o], MLO[o], MHI[o], EC[o],
-               KEYS[o], GST[o], tj, tml, tal, tn, ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P, GINV[o],
-               sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o], acc_o, fin_o,
-               cnt_o, steps_o, div_o)
+        _over_blocks(_run_lanes_fx, bounds, C[o], ST[o], APC[o], TABLES, TIDX[o], z_o, ring_o, aps_o, EV[o],
+                     TMP[o], MLO[o], MHI[o], EC[o], KEYS[o], GST[o], tj, tml, tal, tn, ck, cp, RTAB, RIDX[o], NN[o],
+                     H[o], sys.design.P, GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound,
+                     cfg.limits.theta_bound, EREF, REFIDX[o], acc_o, fin_o, cnt_o, steps_o, div_o)
         CNT[o] = cnt_o
     else:
-        runner = _run_lanes_serial if serial else _run_lanes
-        runner(C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o], H[o], sys.design.P,
-               GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound, cfg.limits.theta_bound, EREF, REFIDX[o],
-               acc_o, fin_o, steps_o, div_o)
+        _over_blocks(_run_lanes, bounds, C[o], ST[o], PC[o], X[o], LINE[o], M[o], ck, cp, RTAB, RIDX[o], NN[o],
+                     H[o], sys.design.P, GINV[o], sys.absb, sys.theta_star, cfg.limits.x_bound,
+                     cfg.limits.theta_bound, EREF, REFIDX[o], acc_o, fin_o, steps_o, div_o)
     ACC[o], FIN[o], STEPS[o], DIV[o] = acc_o, fin_o, steps_o, div_o
     metrics = tuple(
         acc_finish(ACC[i], FIN[i, 4:7], bool(DIV[i]), int(STEPS[i]), REFIDX[i] >= 0) for i in range(L)
