@@ -2,8 +2,11 @@
 
 Usage::
 
-    python bench/alloc.py [--json] [--n1 2000] [--n2 12000] [--transports zenoh,can]
-    python bench/alloc.py --counter native [--json] [--n1 500] [--n2 4500]
+    python bench/alloc.py [--json] [--n1 2000] [--n2 12000] [--transports zenoh,can] [--laws LIST]
+    python bench/alloc.py --counter native [--json] [--n1 500] [--n2 4500] [--h 0.001] [--laws LIST]
+
+Every adaptive law's loop is counted (``--laws``, default all of :data:`controller.laws.LAWS`,
+with the parameters of configs/default.toml's tables).
 
 With ``--counter native`` the loop row is counted at native speed instead:
 ``bench/malloc_count.c``, compiled on the spot and preloaded, counts every
@@ -17,8 +20,8 @@ two runs of the same program with ``PYTHONMALLOC=malloc`` (so every CPython
 object allocation is a malloc that DHAT sees) under ``valgrind --tool=dhat``,
 which cancels start-up and tear-down. Rows:
 
-* ``loop``: the real-time controller loop (:class:`controller.realtime.RealtimeController`)
-  over the in-process transport, fed by an allocation-free feeder thread;
+* ``loop, law L``: the real-time controller loop (:class:`controller.realtime.RealtimeController`)
+  running law L over the in-process transport, fed by an allocation-free feeder thread;
   this is our own loop, and the goal is 0.
 * ``transport:<name>``: one send + newest-frame poll of a 48-byte frame over
   that transport (zenoh, can), i.e. what the library costs per step.
@@ -43,6 +46,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from controller.laws import LAWS  # noqa: E402
 
 __all__ = ["main", "dhat_blocks", "per_step"]
 
@@ -109,28 +114,32 @@ def build_malloc_count(out_dir: str) -> str:
     return lib
 
 
-def native_per_step(n1: int, n2: int, h: float = 0.001, timeout: float = 300.0) -> dict:
-    """Mallocs per step of the loop's own thread, counted at native speed (two runs, N1 and N2 cycles)."""
+def native_per_step(n1: int, n2: int, h: float = 0.001, laws: tuple[str, ...] = ("plain",),
+                    timeout: float = 300.0) -> dict:
+    """Mallocs per step of the loop's own thread, counted at native speed: in one probe process, for
+    each law, a run of N1 and one of N2 cycles (the warm-up before each loop is not counted)."""
     with tempfile.TemporaryDirectory(prefix="dstr-mcount-") as tmp:
         lib = build_malloc_count(tmp)
         env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=lib, OPENBLAS_NUM_THREADS="1")
-        outs = []
-        for n in (20, n1, n2):  # the first run fills numba's cache (a fresh clone compiles once)
-            p = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe", "loop", "--cycles", str(n),
-                                "--h", repr(h)], cwd=ROOT, capture_output=True, text=True, env=env, timeout=timeout)
-            if p.returncode != 0:
-                raise RuntimeError(f"probe failed ({p.returncode}): {p.stderr[-2000:]}")
-            outs.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    (_, o1, o2) = outs
-    if o1["mallocs"] is None:
-        raise RuntimeError("the preloaded counter was not found in the probe (LD_PRELOAD ignored?)")
-    ds = o2["steps"] - o1["steps"]
-    return {"mallocs_n1": o1["mallocs"], "mallocs_n2": o2["mallocs"], "steps_n1": o1["steps"], "steps_n2": o2["steps"],
-            "status": [o1["status"], o2["status"]], "h": h,
+        p = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe", "loops", "--laws", ",".join(laws),
+                            "--n1", str(n1), "--n2", str(n2), "--h", repr(h)], cwd=ROOT, capture_output=True,
+                           text=True, env=env, timeout=timeout)
+    if p.returncode != 0:
+        raise RuntimeError(f"probe failed ({p.returncode}): {p.stderr[-2000:]}")
+    runs = json.loads(p.stdout.strip().splitlines()[-1])
+    out = {"h": h, "laws": {}}
+    for law, (o1, o2) in runs.items():
+        if o1["mallocs"] is None:
+            raise RuntimeError("the preloaded counter was not found in the probe (LD_PRELOAD ignored?)")
+        ds = o2["steps"] - o1["steps"]
+        out["laws"][law] = {
+            "mallocs_n1": o1["mallocs"], "mallocs_n2": o2["mallocs"], "steps_n1": o1["steps"], "steps_n2": o2["steps"],
+            "status": [o1["status"], o2["status"]],
             "allocs_per_step": (o2["mallocs"] - o1["mallocs"]) / ds if ds else None,
             # a cycle the loop skipped (the CPU was taken from it) is recorded as a gap, which may
             # allocate a few times: the count that tells a stalled run from an allocating step
             "gaps": [o1.get("gaps"), o2.get("gaps")], "skipped": [o1.get("skipped"), o2.get("skipped")]}
+    return out
 
 
 # ---- probes (run under valgrind, or with the native counter) ---------------------------------------------------------------
@@ -148,8 +157,9 @@ def _thread_mallocs():
     return get
 
 
-def _probe_loop(cycles: int, h: float = 0.004) -> dict:
-    """The real-time controller loop over the in-process transport (``h`` slow enough for valgrind)."""
+def _probe_loop(cycles: int, h: float = 0.004, law: str = "plain") -> dict:
+    """The real-time controller loop over the in-process transport (``h`` slow enough for valgrind),
+    running the adaptive law ``law`` with the parameters of configs/default.toml's tables."""
     from bus.codec import MEASUREMENT_STRUCT, pack_measurement_into
     from bus.settings import InprocSettings
     from bus.transport import Channel, open_transport
@@ -160,7 +170,7 @@ def _probe_loop(cycles: int, h: float = 0.004) -> dict:
 
     cfg = load_config(ROOT / "configs" / "default.toml")
     sys_ = build_system(cfg)
-    kernel = DirectSTR(design_from_config(cfg), h, cfg.adaptation.theta0, cfg.adaptation.xm0)
+    kernel = DirectSTR(design_from_config(cfg, law=law), h, cfg.adaptation.theta0, cfg.adaptation.xm0)
     s = InprocSettings(hub_name="alloc")
     tag = 77
     with open_transport(s, "alloc", frozenset({Channel.MEAS, Channel.END})) as tc, \
@@ -255,13 +265,25 @@ def main(argv=None) -> int:
     ap.add_argument("--transports", default="zenoh,can", help="library rows (comma-separated; '' for none)")
     ap.add_argument("--counter", choices=("dhat", "native"), default="dhat",
                     help="dhat: valgrind DHAT, every thread (the proof); native: bench/malloc_count.c, the loop's thread")
-    ap.add_argument("--h", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--laws", default=",".join(LAWS), help="adaptive laws whose loop is counted (comma-separated; "
+                    "default every law)")
+    ap.add_argument("--h", type=float, default=None, help="sample period of the loop (s); default 4 ms under DHAT, "
+                    "1 ms with the native counter")
     ap.add_argument("--probe", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--cycles", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    laws = tuple(x for x in args.laws.split(",") if x)
+    bad = [x for x in laws if x not in LAWS]
+    if bad or not laws:
+        print(f"--laws: unknown law {bad[0]!r} (laws: {', '.join(LAWS)})" if bad else "--laws: none given",
+              file=sys.stderr)
+        return 2
     if args.probe:
-        if args.probe == "loop":
-            res = _probe_loop(args.cycles, 0.004 if args.h is None else args.h)
+        if args.probe.startswith("loop:"):
+            res = _probe_loop(args.cycles, 0.004 if args.h is None else args.h, args.probe.split(":")[1])
+        elif args.probe == "loops":
+            h = 0.001 if args.h is None else args.h
+            res = {law: [_probe_loop(n, h, law) for n in (args.n1, args.n2)] for law in laws}
         else:
             res = _probe_transport(args.probe.split(":")[1], args.cycles)
         print(json.dumps(res))
@@ -269,28 +291,31 @@ def main(argv=None) -> int:
     if args.counter == "native":
         n1 = 500 if args.n1 == 2000 else args.n1  # native runs at h = 1 ms: fewer steps give seconds
         n2 = 4500 if args.n2 == 12000 else args.n2
-        out = native_per_step(n1, n2)
+        out = native_per_step(n1, n2, 0.001 if args.h is None else args.h, laws)
         if args.json:
             print(json.dumps(out))
         else:
-            print(f"controller loop thread, native counter: {out['mallocs_n1']} mallocs in {out['steps_n1']} steps, "
-                  f"{out['mallocs_n2']} in {out['steps_n2']}: {out['allocs_per_step']:.4f} per step")
+            for law, r in out["laws"].items():
+                print(f"controller loop thread, law {law}, native counter: {r['mallocs_n1']} mallocs in "
+                      f"{r['steps_n1']} steps, {r['mallocs_n2']} in {r['steps_n2']}: {r['allocs_per_step']:.4f} per step")
         return 0
     if shutil.which("valgrind") is None:
         print("valgrind not found: install it (Debian: apt install valgrind) to count allocations", file=sys.stderr)
         return 2
-    loop = per_step(["--probe", "loop"], args.n1, args.n2)
+    loops = {law: per_step(["--probe", f"loop:{law}"], args.n1, args.n2) for law in laws}
     rows = {}
     for tr in [t for t in args.transports.split(",") if t]:
         rows[tr] = per_step(["--probe", f"transport:{tr}"], args.n1, args.n2)
-    out = {"allocs_per_step": loop["allocs_per_step"], "loop": loop,
+    first = loops[laws[0]]
+    out = {"allocs_per_step": first["allocs_per_step"], "loop": first,
+           "laws": {k: v["allocs_per_step"] for k, v in loops.items()}, "law_detail": loops,
            "transports": {k: v["allocs_per_step"] for k, v in rows.items()}, "transport_detail": rows,
            "n1": args.n1, "n2": args.n2}
     if args.json:
         print(json.dumps(out))
     else:
         print(f"{'path':<22} {'blocks(N1)':>11} {'blocks(N2)':>11} {'steps N1':>9} {'steps N2':>9} {'allocs/step':>12}")
-        for name, r in [("controller loop", loop)] + [(f"transport {k}", v) for k, v in rows.items()]:
+        for name, r in [(f"loop, law {k}", v) for k, v in loops.items()] + [(f"transport {k}", v) for k, v in rows.items()]:
             print(f"{name:<22} {r['blocks_n1']:>11} {r['blocks_n2']:>11} {r['steps_n1']:>9} {r['steps_n2']:>9} "
                   f"{r['allocs_per_step']:>12.3f}")
     return 0

@@ -39,6 +39,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from controller.laws import LAWS
 from dstr.config import load_config
 from plant_sim.effects import Effects, Loss
 from study.sampled import Lane, run_batch, run_single
@@ -163,6 +164,27 @@ def main() -> int:
         fsteps = int(res.steps.sum())
         fdiv = sum(m.diverged for m in res.metrics)
     batch_fx = [fsteps / t for t in ft]
+    # every adaptive law against the plain law, measured here: single runs and batches interleaved
+    laws = {}
+    law_lanes = lanes[: max(1, len(lanes) // 5)]
+    for law in LAWS:
+        sl = build_system(cfg, law=law)
+        run_single(sl)
+        run_batch(sl, law_lanes[:8], duration=0.5)
+        st, btl = [], []
+        for _ in range(a.repeat):
+            t0 = time.perf_counter()
+            rl = run_single(sl)
+            st.append(rl.metrics.steps / (time.perf_counter() - t0))
+        for _ in range(max(1, a.repeat // 2 + 1)):
+            t0 = time.perf_counter()
+            bl = run_batch(sl, law_lanes, duration=a.batch_duration)
+            btl.append(int(bl.steps.sum()) / (time.perf_counter() - t0))
+        laws[law] = {"single_steps_per_s": max(st), "batch_config_steps_per_s": max(btl)}
+    for law in LAWS:
+        laws[law]["single_ratio_to_plain"] = laws[law]["single_steps_per_s"] / laws["plain"]["single_steps_per_s"]
+        laws[law]["batch_ratio_to_plain"] = (laws[law]["batch_config_steps_per_s"]
+                                             / laws["plain"]["batch_config_steps_per_s"])
     mc_lanes = [Lane(0.001, 0.0, 1.0, dataclasses.replace(EFFECTS, seed=i)) for i in range(a.mc_seeds)]
     mt = []
     for _ in range(2):
@@ -190,11 +212,13 @@ def main() -> int:
         "monte_carlo_seeds": a.mc_seeds,
         "monte_carlo_wall_s": min(mt),
         "monte_carlo_diverged": sum(m.diverged for m in mres.metrics),
+        "laws": laws,
+        "law_batch_lanes": len(law_lanes),
         "threads": numba.get_num_threads(),
-        "threading_layer": numba.threading_layer(),
         "loadavg_1min": os.getloadavg()[0],
         "goals": {"single_steps_per_s": 5e5, "batch_config_steps_per_s": 5e7,
-                  "batch_effects_config_steps_per_s": 3e7, "monte_carlo_wall_s": 10.0},
+                  "batch_effects_config_steps_per_s": 3e7, "monte_carlo_wall_s": 10.0,
+                  "law_ratio_to_plain": 0.85},
     }
     if a.json:
         print(json.dumps(out))
@@ -210,7 +234,12 @@ def main() -> int:
     print(f"{f'batch, every effect on, same lanes (config-steps/s)':<44}"
           f"{out['batch_effects_config_steps_per_s']:>14.4g}{out['batch_effects_config_steps_per_s_median']:>14.4g}")
     print(f"{f'Monte Carlo, {a.mc_seeds} seeds x 40 s, h = 1 ms (wall s)':<44}{out['monte_carlo_wall_s']:>14.3g}")
-    print(f"threads {out['threads']} ({out['threading_layer']}), load average {out['loadavg_1min']:.2f}, "
+    for law, v in laws.items():
+        print(f"{f'law {law}: single (steps/s), ratio':<44}{v['single_steps_per_s']:>14.4g}"
+              f"{v['single_ratio_to_plain']:>14.3f}")
+        print(f"{f'law {law}: batch {len(law_lanes)} lanes, ratio':<44}{v['batch_config_steps_per_s']:>14.4g}"
+              f"{v['batch_ratio_to_plain']:>14.3f}")
+    print(f"threads {out['threads']} (Python threads over nogil lanes), load average {out['loadavg_1min']:.2f}, "
           f"{steps} config-steps, {div} lanes diverged")
     return 0
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
+from controller.laws import AdaptiveLaw
+
 __all__ = ["DesignError", "STRDesign", "reference_model", "B_INPUT"]
 
 #: Input direction of the canonical second-order form, B = [0, 1]'.
@@ -67,8 +69,8 @@ class STRDesign:
         Symmetric positive-definite adaptation gain.
     sgn_b : int
         Sign of the plant's input gain, +1 or -1 (the only plant knowledge).
-    normalise : bool
-        Divide the update by ``1 + phi'phi`` (the seed's optional normalisation).
+    law : AdaptiveLaw
+        The gain update (:mod:`controller.laws`); the seed's law by default.
 
     Attributes
     ----------
@@ -85,7 +87,7 @@ class STRDesign:
     Q: np.ndarray
     Gamma: np.ndarray
     sgn_b: int
-    normalise: bool = False
+    law: AdaptiveLaw = AdaptiveLaw()
     Am: np.ndarray = field(init=False, repr=False)
     Bm: np.ndarray = field(init=False, repr=False)
     P: np.ndarray = field(init=False, repr=False)
@@ -117,6 +119,11 @@ class STRDesign:
         object.__setattr__(self, "Bm", Bm)
         object.__setattr__(self, "P", P)
         object.__setattr__(self, "PB", P @ B_INPUT)
+
+    @property
+    def normalise(self) -> bool:
+        """Whether the update is divided by ``1 + phi'phi`` (law ``normalised``)."""
+        return self.law.name == "normalised"
 
     def lyapunov_residual(self) -> float:
         """Max-abs residual of ``Am' P + P Am + Q`` (should be ~1e-15)."""

@@ -43,7 +43,7 @@ from numba.core.extending import intrinsic
 from bus import layout as L
 from controller.clock import PhaseChoice, choose_phase, grid_start, spin_until
 from controller.command import Command, command_value
-from controller.kernel import DirectSTR, kernel_step
+from controller.kernel import NCOEF, DirectSTR, kernel_step
 
 __all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
            "spin_until", "FrozenGC", "LOG_COLUMNS"]
@@ -75,12 +75,12 @@ def rt_stamp_header(u8, u16, u32, i64, kind, tag, seq, send_ns):
 
 # Workspace layout (float64): coefficients, loop memory, scalars, command parameters.
 _WS_COEF = 0
-_WS_MEM = 20  # [last meas seq, overruns, skipped, cycles done, bad frames, reused]
-_WS_H = 26
-_WS_TAG = 27
-_WS_THB = 28
-_WS_CK = 29
-_WS_CP = 30
+_WS_MEM = _WS_COEF + NCOEF  # [last meas seq, overruns, skipped, cycles done, bad frames, reused]
+_WS_H = _WS_MEM + 6
+_WS_TAG = _WS_H + 1
+_WS_THB = _WS_TAG + 1
+_WS_CK = _WS_THB + 1
+_WS_CP = _WS_CK + 1
 # Frame area (uint8): measurement, actuation, telemetry, back to back.
 _F_MEAS = 0
 _F_ACT = _F_MEAS + _MS
@@ -229,7 +229,7 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
         argument tuple from CPython's free list.
     """
     mem = ws[_WS_MEM:_WS_MEM + 6]
-    c = ws[_WS_COEF:_WS_COEF + 20]
+    c = ws[_WS_COEF:_WS_COEF + NCOEF]
     h = ws[_WS_H]
     tag = int(ws[_WS_TAG])
     thb = ws[_WS_THB]
@@ -423,7 +423,7 @@ class RealtimeController:
         self.tele_buf = bytearray(_TS)
         self.act_arr = np.frombuffer(self.act_buf, dtype=np.uint8)
         self.ws = np.zeros(_WS_CP + self.params.size)
-        self.ws[_WS_COEF:_WS_COEF + 20] = kernel.coef
+        self.ws[_WS_COEF:_WS_COEF + NCOEF] = kernel.coef
         self.ws[_WS_H] = self.h
         self.ws[_WS_TAG] = float(self.tag)
         self.ws[_WS_THB] = self.thb

@@ -55,6 +55,15 @@ def _number_list(text: str) -> tuple[float, ...]:
     return _float_list(text, "numbers")
 
 
+def _name_list(text: str) -> tuple[str, ...]:
+    """Comma-separated names (``plain,sigma``); whether they name anything is checked later,
+    with the key (``--law: sweep.laws ...``)."""
+    vals = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not vals:
+        raise argparse.ArgumentTypeError("empty list")
+    return vals
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="dstr", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -84,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Monte Carlo: comma-separated sensor noise sigmas (state units, both states)")
     s.add_argument("--seeds", type=int, default=None, help="Monte Carlo replications per grid point")
     s.add_argument("--dask", default=None, help="run the lanes on this Dask distributed scheduler (tcp://HOST:PORT)")
+    s.add_argument("--law", type=_name_list, default=None, metavar="LIST",
+                   help="compare these adaptive laws (comma-separated: plain, normalised, sigma, switching_sigma, "
+                        "e_mod, projection, dead_zone) on the same grid and seeds, each with its [adaptation.<law>] "
+                        "parameters (default [sweep].laws; empty: the config's own law)")
 
     r = sub.add_parser("run", help="run the controller and plant as separate processes over a bus")
     r.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")
@@ -119,6 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     rl = sub.add_parser("replay", help="replay an MCAP log through a fresh controller, bit for bit")
     rl.add_argument("log")
     rl.add_argument("--json", action="store_true")
+
+    an = sub.add_parser("analyse", help="frozen-gain stability boundaries and mean-square stability under loss")
+    an.add_argument("--config", default=None, help="a TOML file or a shipped config's name (default: default)")
+    an.add_argument("--no-adaptive", action="store_true",
+                    help="skip the adaptive loop's measured h and tau boundaries (the sweep's bisections)")
+    an.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
     cf = sub.add_parser("configs", help="list the shipped configs, or print one (`dstr configs show NAME`)")
     cf.add_argument("action", nargs="?", choices=("show",), help="print a shipped config's TOML")
@@ -165,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
             from dstr.cmd_log import cmd_report
 
             return cmd_report(args)
+        if args.command == "analyse":
+            from dstr.cmd_analyse import cmd_analyse
+
+            return cmd_analyse(args)
         if args.command == "configs":
             return _cmd_configs(args)
         if args.command == "replay":

@@ -22,7 +22,8 @@ from study.montecarlo import (DIVERGED_LIMIT, EffectPoint, boundary_h_random, bo
 from study.sweep import check_grid, clean_json
 from study.system import build_system, n_samples
 
-__all__ = ["cmd_monte_carlo", "MC_CSV_COLUMNS", "MAX_BOUNDARY_COMBOS", "format_mc_table"]
+__all__ = ["cmd_monte_carlo", "MC_CSV_COLUMNS", "MAX_BOUNDARY_COMBOS", "format_mc_table", "effect_axes",
+           "mc_boundaries", "mc_row_values"]
 
 #: Columns of montecarlo.csv (empty field: not available).
 MC_CSV_COLUMNS = ("h", "tau", "jitter", "meas_loss", "act_loss", "noise", "seeds", "diverged", "diverged_fraction",
@@ -84,6 +85,33 @@ def format_mc_table(points: list[dict], boundaries: list[dict], seeds: int, dura
     return "\n".join(lines)
 
 
+def effect_axes(sw) -> list[tuple]:
+    """The effect axes of ``[sweep]`` (jitter, meas loss, act loss, noise): sorted values, or
+    ``(None,)`` (the config's setting) for an axis not swept."""
+    return [tuple(sorted(set(v))) or (None,) for v in (sw.jitter, sw.meas_loss, sw.act_loss, sw.noise)]
+
+
+def mc_boundaries(sys_, sw, axes: list[tuple], duration: float) -> list[dict]:
+    """The tau and h boundaries under randomness for each combination of effect levels (at most
+    :data:`MAX_BOUNDARY_COMBOS`), as dicts."""
+    boundaries = []
+    combos = list(product(*axes))[:MAX_BOUNDARY_COMBOS]
+    tau_max = min(2.0, duration / 8.0)
+    h_max = min(1.0, duration / 8.0)
+    for j, ml, al, n in combos:
+        p = EffectPoint(sw.boundary_tau_at_h, 0.0, j, ml, al, n)
+        boundaries.append(boundary_tau_random(sys_, p, sw.seeds, duration, tau_max, sw.boundary_tol).as_dict())
+        p = EffectPoint(H_SCAN_MIN, sw.boundary_h_at_tau, j, ml, al, n)
+        boundaries.append(boundary_h_random(sys_, p, sw.seeds, duration, H_SCAN_MIN, h_max,
+                                            sw.boundary_tol).as_dict())
+    return boundaries
+
+
+def mc_row_values(d: dict) -> list:
+    """One row of montecarlo.csv (the columns of :data:`MC_CSV_COLUMNS`)."""
+    return _row(d)
+
+
 def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
     """Run a Monte Carlo sweep (``cfg`` has the flags applied and validated)."""
     sw = cfg.sweep
@@ -91,7 +119,7 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
     hs, taus = check_grid(sw.h, sw.tau, duration)
     out = prepare_out(args, sw)
     sys_ = build_system(cfg)
-    axes = [tuple(sorted(set(v))) or (None,) for v in (sw.jitter, sw.meas_loss, sw.act_loss, sw.noise)]
+    axes = effect_axes(sw)
     points = grid_points(hs, taus, *axes)
     runner = None
     client = None
@@ -111,17 +139,7 @@ def cmd_monte_carlo(args: argparse.Namespace, cfg, t_start: float) -> int:
     try:
         stats = run_points(sys_, points, sw.seeds, duration, progress=None if bar is None else bar.update,
                            runner=runner)
-        boundaries = []
-        if not args.no_boundaries:
-            combos = list(product(*axes))[:MAX_BOUNDARY_COMBOS]
-            tau_max = min(2.0, duration / 8.0)
-            h_max = min(1.0, duration / 8.0)
-            for j, ml, al, n in combos:
-                p = EffectPoint(sw.boundary_tau_at_h, 0.0, j, ml, al, n)
-                boundaries.append(boundary_tau_random(sys_, p, sw.seeds, duration, tau_max, sw.boundary_tol).as_dict())
-                p = EffectPoint(H_SCAN_MIN, sw.boundary_h_at_tau, j, ml, al, n)
-                boundaries.append(boundary_h_random(sys_, p, sw.seeds, duration, H_SCAN_MIN, h_max,
-                                                    sw.boundary_tol).as_dict())
+        boundaries = [] if args.no_boundaries else mc_boundaries(sys_, sw, axes, duration)
     finally:
         if bar is not None:
             bar.close()

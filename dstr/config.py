@@ -30,6 +30,11 @@ __all__ = [
     "JITTERS",
     "ReferenceModelConfig",
     "AdaptationConfig",
+    "SigmaConfig",
+    "SwitchingSigmaConfig",
+    "EModConfig",
+    "ProjectionConfig",
+    "DeadZoneConfig",
     "CommandConfig",
     "SimulationConfig",
     "LimitsConfig",
@@ -232,14 +237,65 @@ class ReferenceModelConfig:
 
 
 @dataclass(frozen=True)
+class SigmaConfig:
+    """``law = "sigma"``: leakage rate sigma (1/s), > 0."""
+
+    sigma: float = 0.0
+
+
+@dataclass(frozen=True)
+class SwitchingSigmaConfig:
+    """``law = "switching_sigma"``: leakage sigma (1/s) above the gain norm m0 (-), ramped to 2 m0."""
+
+    sigma: float = 0.0
+    m0: float = 0.0
+
+
+@dataclass(frozen=True)
+class EModConfig:
+    """``law = "e_mod"``: leakage mu per unit |s| (mu |s| Gamma th), > 0."""
+
+    mu: float = 0.0
+
+
+@dataclass(frozen=True)
+class ProjectionConfig:
+    """``law = "projection"``: the gains stay in the ball |th| <= th_max (-)."""
+
+    th_max: float = 0.0
+
+
+@dataclass(frozen=True)
+class DeadZoneConfig:
+    """``law = "dead_zone"``: no update while |s| <= width (``on = "s"``) or |e| <= width (``on = "e"``)."""
+
+    on: str = "s"
+    width: float = 0.0
+
+
+@dataclass(frozen=True)
 class AdaptationConfig:
-    """Lyapunov weight Q, adaptation gain Gamma, sgn(b), initial conditions."""
+    """Lyapunov weight Q, adaptation gain Gamma, sgn(b), initial conditions, the law.
+
+    ``law`` names the gain update (:mod:`controller.laws`); each law's parameters sit in its
+    own table (``[adaptation.sigma]`` and so on), so one file can hold several and a sweep
+    can compare them. ``normalise = true`` is ``law = "normalised"``. ``sgn_b`` is the sign
+    of b the controller is told: 0 takes the plant's (the theorem's assumption); +1 or -1
+    overrides it, e.g. to show the wrong sign's failure.
+    """
 
     Q: tuple[tuple[float, ...], ...] = ((1.0, 0.0), (0.0, 1.0))
     Gamma: tuple[tuple[float, ...], ...] = ((10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, 5.0))
     theta0: tuple[float, ...] = (0.0, 0.0, 0.0)
     xm0: tuple[float, ...] = (0.0, 0.0)
     normalise: bool = False
+    law: str = "plain"
+    sgn_b: int = 0
+    sigma: SigmaConfig = field(default_factory=SigmaConfig)
+    switching_sigma: SwitchingSigmaConfig = field(default_factory=SwitchingSigmaConfig)
+    e_mod: EModConfig = field(default_factory=EModConfig)
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    dead_zone: DeadZoneConfig = field(default_factory=DeadZoneConfig)
 
 
 @dataclass(frozen=True)
@@ -357,6 +413,9 @@ class SweepConfig:
     seeds: int = 1
     #: a Dask distributed scheduler ("tcp://host:8786") to run the lanes on; "": this machine
     dask: str = ""
+    #: adaptive laws to compare on the same grid and seeds (``--law``), each with its parameters
+    #: from its ``[adaptation.<law>]`` table; empty: the config's own law only
+    laws: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -557,8 +616,9 @@ _RUN_FLAGS = {"h": ("--h", "simulation.h"), "tau": ("--tau", "simulation.tau"),
 _SWEEP_FLAGS = {"h": ("--h", "sweep.h"), "tau": ("--tau", "sweep.tau"), "duration": ("--duration", "sweep.duration"),
                 "jitter": ("--jitter", "sweep.jitter"), "meas_loss": ("--meas-loss", "sweep.meas_loss"),
                 "act_loss": ("--act-loss", "sweep.act_loss"), "noise": ("--noise", "sweep.noise"),
-                "seeds": ("--seeds", "sweep.seeds"), "dask": ("--dask", "sweep.dask")}
-_SWEEP_TYPES = {"duration": float, "seeds": int, "dask": str}
+                "seeds": ("--seeds", "sweep.seeds"), "dask": ("--dask", "sweep.dask"),
+                "laws": ("--law", "sweep.laws")}
+_SWEEP_TYPES = {"duration": float, "seeds": int, "dask": str, "laws": tuple[str, ...]}
 
 
 def _naming_flags(exc: ConfigError, flags: dict, over: dict) -> ConfigError:
@@ -604,8 +664,8 @@ def with_sweep_overrides(cfg: Config, h: Any = None, tau: Any = None, duration: 
     """Return a copy with the flags of `dstr sweep` applied to ``[sweep]`` and validated.
 
     ``h``, ``tau``: sequences of seconds; ``duration``: seconds; in ``more``, the Monte Carlo
-    flags ``jitter``, ``meas_loss``, ``act_loss``, ``noise`` (sequences), ``seeds`` (int) and
-    ``dask`` (address). ``None`` keeps the config's value. ``boundaries=False``
+    flags ``jitter``, ``meas_loss``, ``act_loss``, ``noise`` (sequences), ``seeds`` (int),
+    ``dask`` (address) and ``laws`` (law names, ``--law``). ``None`` keeps the config's value. ``boundaries=False``
     (``--no-boundaries``) skips the checks of the ``sweep.boundary_*`` keys, which such a sweep
     does not use. An error that a flag caused names the flag and the key (``--h: sweep.h ...``).
     """
@@ -620,6 +680,7 @@ def with_sweep_overrides(cfg: Config, h: Any = None, tau: Any = None, duration: 
                 tp = _SWEEP_TYPES.get(name, tuple[float, ...])
                 sw = dataclasses.replace(sw, **{name: _coerce(over[name], tp, key)})
         _validate_sweep(sw, boundaries)
+        _validate_sweep_laws(cfg.adaptation, sw.laws)
         from plant_sim.plant import Plant
 
         _check_sampled_plant(Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b), [("sweep.h", v) for v in sw.h])
@@ -673,7 +734,8 @@ def validate(cfg: Config) -> None:
 
     from controller.design import DesignError, STRDesign
     from plant_sim.plant import Plant, PlantError
-    from study.system import command_from_config
+    from controller.laws import LawError
+    from study.system import command_from_config, law_from_config
 
     config_from_dict(config_to_dict(cfg))  # every type, every float finite, every key named
 
@@ -713,12 +775,18 @@ def validate(cfg: Config) -> None:
         raise ConfigError(str(exc)) from None
     Q = _matrix("adaptation.Q", cfg.adaptation.Q, 2)
     G = _matrix("adaptation.Gamma", cfg.adaptation.Gamma, 3)
+    if cfg.adaptation.sgn_b not in (-1, 0, 1) or isinstance(cfg.adaptation.sgn_b, bool):
+        raise ConfigError(f"adaptation.sgn_b must be 0 (the plant's sign), 1 or -1, got {cfg.adaptation.sgn_b!r}")
+    try:
+        law = law_from_config(cfg.adaptation)
+    except LawError as exc:
+        raise ConfigError(str(exc)) from None
     rm = cfg.reference_model
     try:
         with warnings.catch_warnings():
             # SciPy warns (on stderr) when the Lyapunov equation is near-singular; P is judged below
             warnings.simplefilter("ignore", RuntimeWarning)
-            design = STRDesign(rm.wn, rm.zeta, Q, G, 1, cfg.adaptation.normalise)
+            design = STRDesign(rm.wn, rm.zeta, Q, G, 1, law)
     except DesignError as exc:
         msg = str(exc)
         if msg.startswith("Q ") or msg.startswith("Gamma "):
@@ -791,6 +859,7 @@ def validate(cfg: Config) -> None:
     except TransportConfigError as exc:
         raise ConfigError(f"transport.can.{exc}") from None
     _validate_sweep(cfg.sweep, boundaries=True)
+    _validate_sweep_laws(cfg.adaptation, cfg.sweep.laws)
     _check_sampled_plant(plant, [("simulation.h", s.h)] + [("sweep.h", v) for v in cfg.sweep.h])
     _validate_effects(cfg)
 
@@ -920,6 +989,24 @@ def _check_sampled_plant(plant, hs: list[tuple[str, float]]) -> None:
         if not np.isfinite(pc).all():
             raise ConfigError(f"plant: a0 = {plant.a0:g}, a1 = {plant.a1:g}, b = {plant.b:g} give non-finite sampled "
                               f"coefficients at {key} = {hv:g} s (the plant's matrix exponential overflows)")
+
+
+def _validate_sweep_laws(a: AdaptationConfig, laws: tuple[str, ...]) -> None:
+    """Every name in ``sweep.laws`` is a law, and its ``[adaptation.<law>]`` table gives it valid
+    parameters (the message of :func:`study.system.law_from_config`, which names the key)."""
+    if not laws:
+        return
+    from controller.laws import LAWS, LawError
+    from study.system import law_from_config
+
+    for name in laws:
+        if name not in LAWS:
+            raise ConfigError(f"sweep.laws: unknown law {name!r}; the laws are {', '.join(LAWS)}")
+    for name in laws:
+        try:
+            law_from_config(a, name)
+        except LawError as exc:
+            raise ConfigError(f"sweep.laws: law {name!r}: {exc}") from None
 
 
 def _validate_sweep(sw: SweepConfig, boundaries: bool) -> None:

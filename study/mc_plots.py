@@ -67,7 +67,9 @@ def figure_axis(stats: list[PointStats], axis: str, config_name: str, duration: 
         colour = cmap(norm(getattr(pts[0].point, by) * 1e3))
         f = np.array([s.diverged_fraction for s in pts])
         ci = np.array([wilson(s.diverged, s.seeds) for s in pts])
-        ax1.errorbar(xs, f, yerr=[f - ci[:, 0], ci[:, 1] - f], color=colour, marker="o", ms=3, capsize=2, lw=1)
+        # clipped: the Wilson bounds can miss 0 or 1 by an ulp, and matplotlib refuses a negative error
+        yerr = [np.clip(f - ci[:, 0], 0.0, None), np.clip(ci[:, 1] - f, 0.0, None)]
+        ax1.errorbar(xs, f, yerr=yerr, color=colour, marker="o", ms=3, capsize=2, lw=1)
         m = np.array([np.nan if s.tail_rms_e1[0] is None else s.tail_rms_e1[0] for s in pts])
         lo = np.array([np.nan if s.tail_rms_e1[1] is None else s.tail_rms_e1[1] for s in pts])
         hi = np.array([np.nan if s.tail_rms_e1[2] is None else s.tail_rms_e1[2] for s in pts])

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 from controller.command import SEED_MULTISINE, Command
 from controller.design import STRDesign
 from controller.kernel import DirectSTR
+from controller.laws import LAWS, AdaptiveLaw, LawError
 from study.metrics import theta_star
 from plant_sim.effects import Effects, Trace, effects_from_config
 from plant_sim.exact import ExactPlant
@@ -25,10 +26,10 @@ from plant_sim.plant import Plant
 from study.samples import UNTIL_STOPPED_N, n_samples, run_samples, until_stopped, window_samples
 
 if TYPE_CHECKING:
-    from dstr.config import Config
+    from dstr.config import AdaptationConfig, Config
 
 __all__ = ["System", "build_system", "design_from_config", "command_from_config", "n_samples", "until_stopped",
-           "run_samples", "window_samples", "UNTIL_STOPPED_N"]
+           "run_samples", "window_samples", "UNTIL_STOPPED_N", "law_from_config"]
 
 @dataclass(frozen=True)
 class System:
@@ -88,23 +89,78 @@ class System:
         return ExactPlant(self.plant, self.h if h is None else h, self.tau if tau is None else tau, self.cfg.plant.x0)
 
 
-def design_from_config(cfg: Config, gamma_scale: float = 1.0) -> STRDesign:
-    """The regulator design: reference model, Q, Gamma and sgn(b) only."""
+def law_from_config(a: AdaptationConfig, name: str | None = None) -> AdaptiveLaw:
+    """The adaptive law ``[adaptation]`` configures (or the law ``name``, with its table's
+    parameters: how a sweep over laws reads them).
+
+    Raises
+    ------
+    LawError
+        Unknown law, a law and ``normalise = true`` that disagree, or a bad parameter; the
+        message names the key.
+    """
+    law = a.law if name is None else name
+    if law not in LAWS:
+        key = "adaptation.law" if name is None else "--law"
+        raise LawError(f"{key} must be one of {', '.join(LAWS)}, got {law!r}")
+    if a.normalise and name is None:
+        if law not in ("plain", "normalised"):
+            raise LawError(f"adaptation.normalise = true is law = \"normalised\", but adaptation.law = {law!r}: "
+                              "give one of them")
+        law = "normalised"
+    kw: dict[str, float] = {}
+    if law == "sigma":
+        kw = dict(sigma=a.sigma.sigma)
+    elif law == "switching_sigma":
+        kw = dict(sigma=a.switching_sigma.sigma, m0=a.switching_sigma.m0)
+    elif law == "e_mod":
+        kw = dict(mu=a.e_mod.mu)
+    elif law == "projection":
+        kw = dict(th_max=a.projection.th_max)
+    elif law == "dead_zone":
+        dz = a.dead_zone
+        if dz.on not in ("s", "e"):
+            raise LawError(f"adaptation.dead_zone.on must be \"s\" (zone in |e'PB|) or \"e\" (zone in |e|), "
+                              f"got {dz.on!r}")
+        if not (dz.width >= 0.0 and math.isfinite(dz.width)):
+            raise LawError(f"adaptation.dead_zone.width must be a finite width >= 0, got {dz.width!r}")
+        kw = {"s0" if dz.on == "s" else "e0": dz.width}
+    for k, v in kw.items():
+        if not (v > 0.0 and math.isfinite(v)) and law != "dead_zone":
+            raise LawError(f"adaptation.{law}.{k} must be finite and > 0 for law = {law!r}, got {v!r}")
+    if law == "projection":
+        n0 = math.sqrt(sum(float(t) ** 2 for t in a.theta0))
+        if not n0 <= kw["th_max"]:
+            raise LawError(f"adaptation.projection.th_max = {kw['th_max']!r} is below |adaptation.theta0| = "
+                              f"{n0:.6g}: the initial gains would start outside the ball they are projected onto")
+    try:
+        return AdaptiveLaw(law, **kw)
+    except LawError as exc:  # pragma: no cover - the checks above name the key first
+        raise LawError(f"adaptation.{law}: {exc}") from None
+
+
+def design_from_config(cfg: Config, gamma_scale: float = 1.0, law: str | None = None) -> STRDesign:
+    """The regulator design: reference model, Q, Gamma, sgn(b) and the law only (``law``: another
+    law than the config's, with its parameters from the config's table)."""
     a = cfg.adaptation
-    sgn_b = int(math.copysign(1.0, cfg.plant.b)) if cfg.plant.b != 0 else 0
+    if a.sgn_b != 0:
+        sgn_b = a.sgn_b  # told explicitly (the wrong sign is a study of its own)
+    else:
+        sgn_b = int(math.copysign(1.0, cfg.plant.b)) if cfg.plant.b != 0 else 0
     return STRDesign(
         cfg.reference_model.wn,
         cfg.reference_model.zeta,
         np.array(a.Q, dtype=float),
         gamma_scale * np.array(a.Gamma, dtype=float),
         sgn_b,
-        a.normalise,
+        law_from_config(a, law),
     )
 
 
-def build_system(cfg: Config, gamma_scale: float = 1.0) -> System:
-    """Build a :class:`System` (the config is assumed validated)."""
-    design = design_from_config(cfg, gamma_scale)
+def build_system(cfg: Config, gamma_scale: float = 1.0, law: str | None = None) -> System:
+    """Build a :class:`System` (the config is assumed validated; ``law``: see
+    :func:`design_from_config`)."""
+    design = design_from_config(cfg, gamma_scale, law)
     plant = Plant(cfg.plant.a0, cfg.plant.a1, cfg.plant.b)
     ts = theta_star(plant.a0, plant.a1, plant.b, cfg.reference_model.wn, cfg.reference_model.zeta)
     trace = None

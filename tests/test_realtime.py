@@ -14,27 +14,33 @@ import numpy as np
 import pytest
 
 from controller.clock import NOISE_HITS, PROBE_S
-from controller.kernel import kernel_step
-from controller.realtime import _F_SIZE, CYCLE_OK, LOG_COLUMNS, rt_cycle, rt_stamp_header
+from controller.kernel import NCOEF, kernel_step
+from controller.laws import LAWS
+from controller.realtime import (_F_SIZE, _WS_CK, _WS_COEF, _WS_CP, _WS_H, _WS_TAG, _WS_THB, CYCLE_OK, LOG_COLUMNS,
+                                 rt_cycle, rt_stamp_header)
 from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
 from recording.mcaplog import read_log
 from study.realtime_summary import realtime_summary
+from study.system import build_system
 from tests.conftest import ROOT, FeederBus
 
 FIELDS = ("overruns", "wake_late_p50_s", "wake_late_p99_s", "wake_late_max_s", "latency_p50_s", "latency_p99_s",
           "step_time_p50_s")
 
 
-def test_rt_cycle_is_the_kernel_bit_for_bit(seed_sys):
-    """The real-time cycle decodes, steps the same law, encodes: u and gains equal kernel_step's."""
-    k1 = seed_sys.controller()
-    k2 = seed_sys.controller()
-    ck, cp = seed_sys.command.compile()
-    ws = np.zeros(30 + cp.size)
-    ws[0:20] = k1.coef
-    ws[26], ws[27], ws[28], ws[29] = k1.h, 77.0, 1e6, float(ck)
-    ws[30:] = cp
+@pytest.mark.parametrize("law", LAWS)
+def test_rt_cycle_is_the_kernel_bit_for_bit(seed_cfg, law):
+    """The real-time cycle decodes, steps the same law, encodes: u and gains equal kernel_step's,
+    under every adaptive law."""
+    sys_ = build_system(seed_cfg, law=law)
+    k1 = sys_.controller()
+    k2 = sys_.controller()
+    ck, cp = sys_.command.compile()
+    ws = np.zeros(_WS_CP + cp.size)
+    ws[_WS_COEF:_WS_COEF + NCOEF] = k1.coef
+    ws[_WS_H], ws[_WS_TAG], ws[_WS_THB], ws[_WS_CK] = k1.h, 77.0, 1e6, float(ck)
+    ws[_WS_CP:] = cp
     fr = np.zeros(_F_SIZE, dtype=np.uint8)
     m = fr[:48]
     LOG = np.full((500, len(LOG_COLUMNS)), np.nan)
@@ -216,25 +222,37 @@ GAP_MALLOCS = 8
 @pytest.mark.skipif(shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler for bench/malloc_count.c")
 def test_the_loop_thread_allocates_nothing_per_step():
     """bench/alloc.py with the native counter: the controller loop's thread makes no heap
-    allocation per step (DHAT in the bench is the proof; this counts the same at native speed)."""
+    allocation per step, under every adaptive law (DHAT in the bench is the proof; this counts
+    the same at native speed)."""
+    from controller.laws import LAWS
+
     # counted from the loop's entry (start-up excluded); the loop's only heap use is the record of
     # a gap (cycles skipped while the CPU was taken from it): a few mallocs each. A stalled VM can
-    # make thousands of gaps in a run; such a run says nothing about the step, so it is measured
-    # again (the gaps are counted, not guessed), up to three times.
+    # make hundreds of gaps in a run; such a run says nothing about the step, so a law whose runs
+    # had that many is measured again (the gaps are counted, not guessed), up to three times.
+    todo, results = list(LAWS), {}
     for attempt in range(3):
-        p = subprocess.run([sys.executable, "bench/alloc.py", "--counter", "native", "--json", "--n2", "12500"],
+        p = subprocess.run([sys.executable, "bench/alloc.py", "--counter", "native", "--json", "--n1", "200",
+                            "--n2", "1700", "--laws", ",".join(todo)],
                            cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-2000:]
-        out = json.loads(p.stdout)
-        assert out["status"] == ["complete", "complete"], out
-        steps = out["steps_n2"] - out["steps_n1"]
-        assert steps >= 10000, out
-        gaps = sum(out["gaps"])
-        if GAP_MALLOCS * gaps < 0.25 * steps:
+        for law, out in json.loads(p.stdout)["laws"].items():
+            results[law] = out
+        todo = [law for law in todo if GAP_MALLOCS * sum(results[law]["gaps"]) >= 0.25 * _steps(results[law])]
+        if not todo:
             break
-    # One allocation per step reads as >= 1; the gap records add at most GAP_MALLOCS each.
-    allowed = 0.5 + GAP_MALLOCS * gaps / steps
-    assert out["allocs_per_step"] is not None and abs(out["allocs_per_step"]) < allowed, (out, allowed)
+    assert set(results) == set(LAWS)
+    for law, out in results.items():
+        assert out["status"] == ["complete", "complete"], (law, out)
+        steps = _steps(out)
+        assert steps >= 1200, (law, out)
+        # One allocation per step reads as >= 1; the gap records add at most GAP_MALLOCS each.
+        allowed = 0.5 + GAP_MALLOCS * sum(out["gaps"]) / steps
+        assert out["allocs_per_step"] is not None and abs(out["allocs_per_step"]) < allowed, (law, out, allowed)
+
+
+def _steps(out: dict) -> int:
+    return out["steps_n2"] - out["steps_n1"]
 
 
 @pytest.mark.parametrize("align", [False, True])
