@@ -515,6 +515,8 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
 #: The launcher waits for the recorder while its progress file grows; a recorder that writes
 #: nothing new for this long is hung, not slow [s], and is killed (its log keeps what it flushed).
 RECORDER_STALL_S = 30.0
+#: How long [s] a stalled recorder is given to write its stacks before it is killed.
+RECORDER_STALL_STACKS_S = 0.5
 #: A recorder that has written its result (its log is final) is killed when it has not exited
 #: this long [s] after: twice a Zenoh session's bounded close (bus.zenoh_transport.CLOSE_WAIT_S).
 RECORDER_CLOSE_S = 10.0
@@ -531,7 +533,7 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
     ``max_s`` in all, and it is killed; once it has written its result (the log is
     finalised then) only its bus close is left, and it gets :data:`RECORDER_CLOSE_S` for that.
     """
-    from recording.recorder import read_progress
+    from recording.recorder import STACKS_SIGNAL, read_progress
 
     if rec.poll() is None:
         rec.send_signal(signal.SIGINT)  # drain, then finalise the MCAP file
@@ -554,6 +556,13 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
             elif done_at is not None and now - done_at > RECORDER_CLOSE_S:
                 why = f"had not closed its bus {RECORDER_CLOSE_S:g} s after finalising its log"
             if why is not None:
+                # its stacks first (the recorder dumps them from C, whatever its main thread is
+                # doing), so that the message can say where it was
+                try:
+                    rec.send_signal(STACKS_SIGNAL)
+                    time.sleep(RECORDER_STALL_STACKS_S)
+                except (OSError, ProcessLookupError):
+                    pass
                 rec.kill()
                 break
             time.sleep(0.02)
@@ -577,7 +586,11 @@ def stall_site(err: str) -> str:
     """Where the recorder's main thread was, from the last faulthandler dump in its stderr:
     ``"recorder.py:210 in run_recorder <- ..."``, innermost frames first (the three innermost
     and the innermost of dstr's own); '' without a dump."""
-    blocks = err.split("Thread 0x")
+    import re
+
+    # faulthandler heads each thread "Thread 0x..." and the one it runs on "Current thread 0x..."
+    # (a dump on a signal runs on the main thread)
+    blocks = re.split(r"(?:Current thread|Thread) 0x", err)
     for b in reversed(blocks[1:]):
         frames = [ln.strip() for ln in b.splitlines()[1:] if ln.strip().startswith("File ")]
         if not any("recorder.py" in f for f in frames):

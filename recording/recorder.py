@@ -44,7 +44,7 @@ from recording.mcaplog import EFFECTS_ATTACHMENT, DiskError, LogWriter, versions
 from recording.results import load_result, save_result_dict
 from recording.seqranges import SeqRanges, count_in, missing_ranges
 
-__all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE",
+__all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE", "STACKS_SIGNAL",
            "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
@@ -112,6 +112,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    # every thread's stack to stderr on SIGUSR1, from C (no bytecode needs to run): the
+    # launcher asks for it before it kills a recorder it judged stalled
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
     tag = run_tag_for(run_id)
     h = cfg.simulation.h
     from study.samples import n_samples, until_stopped
@@ -372,6 +375,8 @@ STOP_GRACE_S = 3.0
 #: finalising this long after its loop ended, writes every thread's stack to stderr (the
 #: launcher's report shows it): less than the launcher's stall limit.
 FINALISE_TRACE_S = 20.0
+#: The signal on which the recorder writes every thread's stack to its stderr.
+STACKS_SIGNAL = signal.SIGUSR1
 #: How long [s] a stopped recorder waits for the launcher's account of the frames the loop sent
 #: (it writes it once plant and controller have exited, the plant first): a run until stopped,
 #: and a finite run whose END the recorder has seen (a Ctrl-C to the process group).

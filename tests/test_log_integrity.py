@@ -150,3 +150,44 @@ def test_seq_ranges_hold_any_arrival_order():
         exp = ranges_of(rng.integers(0, 60, 30))
         want = set().union(*[set(range(a, b + 1)) for a, b in exp]) - ref if exp else set()
         assert missing_ranges(exp, s.ranges()) == ranges_of(sorted(want))
+
+
+def test_a_stalled_recorder_is_killed_and_the_message_says_where_it_was(tmp_path):
+    """A recorder that ignores its stop and makes no progress: the launcher asks it for its stacks
+    (SIGUSR1, written from C whatever the main thread does), kills it after the stall limit, and
+    the run's message names the line it was stuck on."""
+    import subprocess
+    import sys
+    import time
+
+    from dstr.launcher import _finalise_recorder
+
+    fake = tmp_path / "recorder.py"
+    fake.write_text(
+        "import faulthandler, signal, time\n"
+        "from recording.recorder import STACKS_SIGNAL\n"
+        "faulthandler.register(STACKS_SIGNAL, all_threads=True)\n"
+        "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+        "open(__file__ + '.up', 'w').close()\n"
+        "def stuck():\n"
+        "    time.sleep(120)\n"
+        "stuck()\n")
+    result = tmp_path / "record.npz"
+    with open(tmp_path / "record.err", "w") as err:
+        rec = subprocess.Popen([sys.executable, str(fake)], stderr=err, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not (tmp_path / "recorder.py.up").exists():
+            assert rec.poll() is None and time.monotonic() < deadline, "the fake recorder did not start"
+            time.sleep(0.02)
+        t0 = time.monotonic()
+        code = _finalise_recorder(rec, result, stall_s=1.0, max_s=20.0)
+        took = time.monotonic() - t0
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert code == -9
+    assert took < 10.0, took  # the stall limit (1 s), the stacks' 0.5 s, not the 120 s sleep
+    text = (tmp_path / "record.err").read_text()
+    assert "wrote nothing for 1 s after its stop: killed" in text, text
+    assert "its main thread was at recorder.py:7 in stuck" in text, text
