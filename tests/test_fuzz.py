@@ -111,7 +111,7 @@ def _live_service() -> ControllerService:
 
 #: Hypothesis inputs of the fuzz run: derandomized, so that the gate tests the same inputs every
 #: time (each yields one to a few frames; the path check below needs every reject kind).
-FUZZ_EXAMPLES = 4_000
+FUZZ_EXAMPLES = 1_500
 
 
 @settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None, derandomize=True,

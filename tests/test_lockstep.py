@@ -193,3 +193,31 @@ def test_losses_at_the_last_samples_count_alike_in_lockstep_and_in_process(seed_
     assert o.controller["held"] == 2
     for name, a, b in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta)):
         assert np.array_equal(a, b), name
+
+
+def test_a_robust_law_is_bit_identical_over_every_transport_and_replays(seed_cfg, tmp_path):
+    """The law is a branch of the one kernel (tests/test_realtime.py steps the real-time cycle
+    under every law): with projection and every effect on, inproc == Zenoh == CAN == the
+    in-process run at every sample, and the replay of the bus log reproduces every output.
+    The ball (|theta| <= 1) is small enough for the projection to act within the 2 s."""
+    law = "projection"
+    import dataclasses
+
+    from tests.conftest import dstr_main
+
+    base = effects_cfg(seed_cfg)
+    a = dataclasses.replace(base.adaptation, law=law,
+                            projection=dataclasses.replace(base.adaptation.projection, th_max=1.0))
+    cfgs = [dataclasses.replace(with_overrides(base, transport=tr), adaptation=a) for tr in TRANSPORTS]
+    ref = run_single(build_system(cfgs[0]))
+    if law == "projection":
+        assert np.linalg.norm(ref.theta, axis=1).max() > 1.0 - 1e-6  # the projection acted
+    log = tmp_path / f"{law}.mcap"
+    outs = {i: run(cfgs[i], record=(i == 1), log=str(log) if i == 1 else None) for i in range(len(cfgs))}
+    for i, tr in enumerate(TRANSPORTS):
+        o = outs[i]
+        assert o.status == "complete", (tr, o.status, o.messages)
+        for name, x, y in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta)):
+            assert np.array_equal(x, y), (tr, name, np.argwhere(x != y)[:3])
+    rp = dstr_main("replay", log)
+    assert rp.returncode == 0 and "replay OK: 2001 samples" in rp.stdout, rp.stdout + rp.stderr
