@@ -234,11 +234,13 @@ def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why
     if case == "not_closing":
         result.write_bytes(b"done")  # it has finalised its log: only its bus close is left
     # ignores the SIGINT that asks it to finalise, and writes nothing; its stall trace (as the
-    # recorder arms one) goes to its stderr file
+    # recorder arms one) and the stacks the launcher asks for before the kill (SIGUSR1, as the
+    # recorder registers them) go to its stderr file; the message reads the last dump
     script = tmp_path / "recorder.py"
     script.write_text("import faulthandler, signal, time\n"
                       "def drain():\n"
                       "    faulthandler.dump_traceback_later(0.1, exit=False)\n"
+                      "    faulthandler.register(signal.SIGUSR1, all_threads=True)\n"
                       "    print('up', flush=True)\n"
                       "    time.sleep(60)\n"
                       "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
@@ -262,7 +264,7 @@ def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why
     last = (tmp_path / "record.err").read_text().splitlines()[-1]
     # the reason, and where the recorder's main thread was (its innermost frames, from the dump)
     assert last == (f"dstr run: the recorder {why}: killed (its log keeps what it flushed); its main thread "
-                    "was at recorder.py:5 in drain <- recorder.py:7 in <module>"), last
+                    "was at recorder.py:6 in drain <- recorder.py:8 in <module>"), last
 
 
 # --- bad frames injected into running lockstep runs ------------------------------------------
