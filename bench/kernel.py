@@ -1,6 +1,6 @@
 """Closed-loop steps per second: single in-process run, batched lanes, and the seed's way.
 
-    python bench/kernel.py [--json] [--lanes N] [--batch-duration S] [--repeat R]
+    python bench/kernel.py [--json] [--lanes N] [--batch-duration S] [--repeat R] [--law-duration S]
 
 * ``single``: :func:`study.sampled.run_single`, seed config, h = 1 ms, T = 40 s
   (40,001 closed-loop samples, every one recorded), best of R.
@@ -10,6 +10,9 @@
 * ``batch_effects``: the same lanes with every effect on (:data:`EFFECTS`), each lane its
   own seed, measured in the same run.
 * ``monte_carlo``: 1,000 seeds x 40 s at h = 1 ms, every effect on, wall time of the call.
+* ``laws``: every adaptive law (:data:`controller.laws.LAWS`, parameters from
+  configs/default.toml) against the plain law, single runs of ``--law-duration`` s and batches of
+  a fifth of the lanes, interleaved law by law; the goal is a ratio of at least 0.85.
 * ``baseline``: the seed's Chapter13_Lesson3.py loop body -- a NumPy 7-vector,
   RK4 at dt = 1 ms, new arrays every step, V and the CSV quantities computed
   each sample -- measured in this same process.
@@ -123,6 +126,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--baseline-steps", type=int, default=4000)
     ap.add_argument("--mc-seeds", type=int, default=1000, help="seeds of the Monte Carlo figure (40 s each)")
+    ap.add_argument("--law-duration", type=float, default=200.0, help="horizon (s) of each law's single runs")
     a = ap.parse_args()
     cfg = load_config(ROOT / "configs" / "default.toml")
     s = build_system(cfg)
@@ -164,23 +168,27 @@ def main() -> int:
         fsteps = int(res.steps.sum())
         fdiv = sum(m.diverged for m in res.metrics)
     batch_fx = [fsteps / t for t in ft]
-    # every adaptive law against the plain law, measured here: single runs and batches interleaved
-    laws = {}
+    # every adaptive law against the plain law, measured here, interleaved (law after law, then
+    # again), so that a change in the machine's speed falls on every law alike; single runs of
+    # --law-duration s, long enough that the law's step, not the call, is timed
     law_lanes = lanes[: max(1, len(lanes) // 5)]
-    for law in LAWS:
-        sl = build_system(cfg, law=law)
-        run_single(sl)
+    systems = {law: build_system(cfg, law=law) for law in LAWS}
+    for law, sl in systems.items():
+        run_single(sl, duration=1.0)
         run_batch(sl, law_lanes[:8], duration=0.5)
-        st, btl = [], []
-        for _ in range(a.repeat):
+    laws = {law: {"single_steps_per_s": 0.0, "batch_config_steps_per_s": 0.0} for law in LAWS}
+    for _ in range(a.repeat):
+        for law, sl in systems.items():
             t0 = time.perf_counter()
-            rl = run_single(sl)
-            st.append(rl.metrics.steps / (time.perf_counter() - t0))
-        for _ in range(max(1, a.repeat // 2 + 1)):
+            rl = run_single(sl, duration=a.law_duration)
+            v = rl.metrics.steps / (time.perf_counter() - t0)
+            laws[law]["single_steps_per_s"] = max(laws[law]["single_steps_per_s"], v)
+    for _ in range(max(1, a.repeat // 2 + 1)):
+        for law, sl in systems.items():
             t0 = time.perf_counter()
             bl = run_batch(sl, law_lanes, duration=a.batch_duration)
-            btl.append(int(bl.steps.sum()) / (time.perf_counter() - t0))
-        laws[law] = {"single_steps_per_s": max(st), "batch_config_steps_per_s": max(btl)}
+            v = int(bl.steps.sum()) / (time.perf_counter() - t0)
+            laws[law]["batch_config_steps_per_s"] = max(laws[law]["batch_config_steps_per_s"], v)
     for law in LAWS:
         laws[law]["single_ratio_to_plain"] = laws[law]["single_steps_per_s"] / laws["plain"]["single_steps_per_s"]
         laws[law]["batch_ratio_to_plain"] = (laws[law]["batch_config_steps_per_s"]
