@@ -45,14 +45,13 @@ def hot_step_times(n: int = 200_000) -> dict:
     import numpy as np
 
     from controller.kernel import kernel_step
-    from controller.realtime import LOG_COLUMNS, address_of, rt_cycle_at, rt_stamp_header
+    from controller.realtime import LOG_COLUMNS, address_of, cycle_workspace, rt_cycle_at, rt_stamp_header
     from study.system import build_system
 
     sys_ = build_system(load_config(ROOT / "configs" / "default.toml"))
     k = sys_.controller()
     ck, cp = sys_.command.compile()
-    ws = np.zeros(30 + cp.size)
-    ws[0:20], ws[26], ws[27], ws[28], ws[29], ws[30:] = k.coef, k.h, 77.0, 1e6, float(ck), cp
+    ws = cycle_workspace(k.coef, k.h, 77, 1e6, ck, cp)
     m, a, t = bytearray(48), bytearray(48), bytearray(64)
     mu = np.frombuffer(m, dtype=np.uint8)
     rt_stamp_header(mu, mu.view(np.uint16), mu.view(np.uint32), mu.view(np.int64), 1, 77, np.uint32(0), 0)

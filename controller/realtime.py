@@ -46,7 +46,7 @@ from controller.command import Command, command_value
 from controller.kernel import NCOEF, DirectSTR, kernel_step
 
 __all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
-           "spin_until", "FrozenGC", "LOG_COLUMNS"]
+           "spin_until", "FrozenGC", "LOG_COLUMNS", "cycle_workspace"]
 
 # The wire layout's one definition (kinds, version, sizes, word offsets), as compile-time constants.
 _VERSION = L.VERSION
@@ -81,6 +81,20 @@ _WS_TAG = _WS_H + 1
 _WS_THB = _WS_TAG + 1
 _WS_CK = _WS_THB + 1
 _WS_CP = _WS_CK + 1
+def cycle_workspace(coef: np.ndarray, h: float, tag: int, theta_bound: float, kind: int,
+                    params: np.ndarray) -> np.ndarray:
+    """The workspace :func:`rt_cycle` reads: the kernel's coefficients, zeroed loop memory, h (s),
+    the run tag, limits.theta_bound, the command's kind and parameters (the layout above)."""
+    ws = np.zeros(_WS_CP + params.size)
+    ws[_WS_COEF:_WS_COEF + NCOEF] = coef
+    ws[_WS_H] = h
+    ws[_WS_TAG] = float(tag)
+    ws[_WS_THB] = theta_bound
+    ws[_WS_CK] = float(kind)
+    ws[_WS_CP:] = params
+    return ws
+
+
 # Frame area (uint8): measurement, actuation, telemetry, back to back.
 _F_MEAS = 0
 _F_ACT = _F_MEAS + _MS
@@ -422,13 +436,7 @@ class RealtimeController:
         self.act_buf = bytearray(_AS)
         self.tele_buf = bytearray(_TS)
         self.act_arr = np.frombuffer(self.act_buf, dtype=np.uint8)
-        self.ws = np.zeros(_WS_CP + self.params.size)
-        self.ws[_WS_COEF:_WS_COEF + NCOEF] = kernel.coef
-        self.ws[_WS_H] = self.h
-        self.ws[_WS_TAG] = float(self.tag)
-        self.ws[_WS_THB] = self.thb
-        self.ws[_WS_CK] = float(self.kind)
-        self.ws[_WS_CP:] = self.params
+        self.ws = cycle_workspace(kernel.coef, self.h, self.tag, self.thb, self.kind, self.params)
         self.mem = self.ws[_WS_MEM:_WS_MEM + 6]
         self.mem[0] = -1.0
         self.until_stopped = bool(until_stopped)

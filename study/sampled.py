@@ -718,8 +718,9 @@ def one_step_remainder(sys: System, run: SampledRun) -> OneStep:
         raise ValueError(f"the one-step analysis is for tau = 0, got tau = {run.tau!r}")
     if run.metrics.diverged:
         raise ValueError("the one-step analysis needs a run that did not diverge")
-    if sys.design.normalise:
-        raise ValueError("the one-step analysis covers the unnormalised law (adaptation.normalise = false)")
+    if sys.design.law.name != "plain":
+        raise ValueError("the one-step analysis covers the plain law (adaptation.law = \"plain\"; "
+                         f"got {sys.design.law.name!r}): docs/robust_laws.md gives the other laws' remainders")
     h = run.h
     d, p = sys.design, sys.plant
     P, Q, G, Am, B = d.P, d.Q, d.Gamma, d.Am, B_INPUT

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 
 from controller.clock import NOISE_HITS, PROBE_S
-from controller.kernel import NCOEF, kernel_step
+from controller.kernel import kernel_step
 from controller.laws import LAWS
-from controller.realtime import (_F_SIZE, _WS_CK, _WS_COEF, _WS_CP, _WS_H, _WS_TAG, _WS_THB, CYCLE_OK, LOG_COLUMNS,
-                                 rt_cycle, rt_stamp_header)
+from controller.realtime import _F_SIZE, CYCLE_OK, LOG_COLUMNS, cycle_workspace, rt_cycle, rt_stamp_header
 from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
 from recording.mcaplog import read_log
@@ -37,10 +36,7 @@ def test_rt_cycle_is_the_kernel_bit_for_bit(seed_cfg, law):
     k1 = sys_.controller()
     k2 = sys_.controller()
     ck, cp = sys_.command.compile()
-    ws = np.zeros(_WS_CP + cp.size)
-    ws[_WS_COEF:_WS_COEF + NCOEF] = k1.coef
-    ws[_WS_H], ws[_WS_TAG], ws[_WS_THB], ws[_WS_CK] = k1.h, 77.0, 1e6, float(ck)
-    ws[_WS_CP:] = cp
+    ws = cycle_workspace(k1.coef, k1.h, 77, 1e6, ck, cp)
     fr = np.zeros(_F_SIZE, dtype=np.uint8)
     m = fr[:48]
     LOG = np.full((500, len(LOG_COLUMNS)), np.nan)
