@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from controller.laws import LAWS  # noqa: E402
 from dstr.config import load_config, with_overrides  # noqa: E402
-from study.robust import drift_config, residual_bound, window_max_norm  # noqa: E402
+from study.robust import drift_config, one_step_remainders, residual_bound, window_max_norm  # noqa: E402
 from study.sampled import run_single  # noqa: E402
 from study.system import build_system  # noqa: E402
 
@@ -78,10 +78,7 @@ def normalised(cfg) -> dict:
     for law in ("plain", "normalised"):
         h = 0.01
         sys_ = build_system(with_overrides(cfg, h=h), law=law)
-        r = run_single(sys_)
-        V = r.col("V")
-        e = np.c_[r.col("x1") - r.col("xm1"), r.col("x2") - r.col("xm2")]
-        R = V[1:] - V[:-1] + h * np.einsum("ij,jk,ik->i", e, sys_.design.Q, e)[:-1]
+        R, _ = one_step_remainders(sys_, run_single(sys_))
         out[law] = float(np.abs(R).mean())
     out["ratio"] = out["normalised"] / out["plain"]
     return out

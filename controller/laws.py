@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["LAWS", "LAW_ID", "NLAWCOEF", "AdaptiveLaw", "LawError"]
+__all__ = ["LAWS", "LAW_ID", "LAW_PARAMS", "NLAWCOEF", "AdaptiveLaw", "LawError"]
 
 #: The law names, in the order of their kernel ids (0 = plain).
 LAWS = ("plain", "normalised", "sigma", "switching_sigma", "e_mod", "projection", "dead_zone")
@@ -33,8 +33,8 @@ LAW_ID = {name: i for i, name in enumerate(LAWS)}
 #: Coefficients a law occupies: [id, p1, p2] (layout in :meth:`AdaptiveLaw.coefficients`).
 NLAWCOEF = 3
 
-#: The parameters each law needs (and may be given).
-_PARAMS = {
+#: The parameters each law needs (and may be given); a config table holds them under these names.
+LAW_PARAMS = {
     "plain": (),
     "normalised": (),
     "sigma": ("sigma",),
@@ -84,7 +84,7 @@ class AdaptiveLaw:
     def __post_init__(self) -> None:
         if self.name not in LAW_ID:
             raise LawError(f"law must be one of {LAWS}, got {self.name!r}")
-        need = _PARAMS[self.name]
+        need = LAW_PARAMS[self.name]
         if self.name == "dead_zone":
             given = [k for k in need if not math.isnan(getattr(self, k))]
             if len(given) != 1:
@@ -99,12 +99,12 @@ class AdaptiveLaw:
             if math.isnan(v):
                 raise LawError(f"{k} is required for law {self.name!r}")
             if not (v > 0.0 and math.isfinite(v)):
-                raise LawError(f"{k} must be finite and > 0, got {v!r}")
+                raise LawError(f"{k} must be finite and > 0 for law = {self.name!r}, got {v!r}")
 
     @property
     def params(self) -> dict[str, float]:
         """The law's own parameters, {name: value} (those given, for ``dead_zone``)."""
-        return {k: getattr(self, k) for k in _PARAMS[self.name] if not math.isnan(getattr(self, k))}
+        return {k: getattr(self, k) for k in LAW_PARAMS[self.name] if not math.isnan(getattr(self, k))}
 
     def coefficients(self) -> tuple[float, float, float]:
         """``(id, p1, p2)`` for the kernel's coefficient vector.

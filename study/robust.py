@@ -18,7 +18,8 @@ import numpy as np
 from controller.laws import AdaptiveLaw
 from study.system import System
 
-__all__ = ["ResidualBound", "residual_bound", "sigma_envelope", "lyapunov_constants", "drift_config", "window_max_norm"]
+__all__ = ["ResidualBound", "residual_bound", "sigma_envelope", "lyapunov_constants", "drift_config", "window_max_norm",
+           "one_step_remainders"]
 
 
 @dataclass(frozen=True)
@@ -141,3 +142,19 @@ def window_max_norm(t: np.ndarray, theta: np.ndarray, width: float = 100.0) -> t
     n = np.linalg.norm(theta, axis=1)
     starts = np.arange(0.0, float(t[-1]) - width + 1e-9, width)
     return starts, np.array([n[(t >= a) & (t < a + width)].max() for a in starts])
+
+
+def one_step_remainders(sys: System, run) -> tuple[np.ndarray, np.ndarray]:
+    """Along a sampled run (tau = 0): the one-step remainder R_k = V_k+1 - V_k + h e_k'Q e_k, and
+    h times the normalised law's uncancelled continuous cross term at sample k,
+    h 2 b s_k th~_k'phi_k phi_k'phi_k / (1 + phi_k'phi_k) (docs/robust_laws.md, section 3); k = 0..N-1."""
+    h = run.h
+    V = run.col("V")
+    x = np.c_[run.col("x1"), run.col("x2")]
+    e = x - np.c_[run.col("xm1"), run.col("xm2")]
+    R = V[1:] - V[:-1] + h * np.einsum("ij,jk,ik->i", e, sys.design.Q, e)[:-1]
+    phi = np.c_[x, run.col("r")]
+    pp = np.sum(phi * phi, axis=1)
+    th = np.c_[run.col("th1"), run.col("th2"), run.col("thr")]
+    cross = 2.0 * sys.plant.b * (e @ sys.design.PB) * np.sum((th - sys.theta_star) * phi, axis=1) * pp / (1.0 + pp)
+    return R, h * cross[:-1]

@@ -227,18 +227,22 @@ def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys,
 
 
 @njit(cache=True, nogil=True)
+def _lane_rows(i, REFIDX, RIDX):
+    """Lane i's rows of the shared tables: (reference row, whether it has one, r_k table row,
+    whether it has one); a lane without one reads row 0, unused."""
+    j = REFIDX[i]
+    q = RIDX[i]
+    return (j if j >= 0 else 0), j >= 0, (q if q >= 0 else 0), q >= 0
+
+
+@njit(cache=True, nogil=True)
 def _run_lanes(lo, hi, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb,
                EREF, REFIDX, ACC, FIN, STEPS, DIV):
     """Lanes lo..hi-1 of a batch, each its rows through the shared lane function (one call
     level: every level numba compiles re-optimises its callees, seconds per level)."""
     dummy = np.zeros((1, _NREC))
     for i in range(lo, hi):
-        j = REFIDX[i]
-        use = j >= 0
-        jj = j if use else 0
-        q = RIDX[i]
-        tab = q >= 0
-        qq = q if tab else 0
+        jj, use, qq, tab = _lane_rows(i, REFIDX, RIDX)
         s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
                          GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
         STEPS[i] = s
@@ -251,12 +255,7 @@ def _run_lanes_fx(lo, hi, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, 
     """:func:`_run_lanes` for lanes with effects."""
     dummy = np.zeros((1, _NREC))
     for i in range(lo, hi):
-        j = REFIDX[i]
-        use = j >= 0
-        jj = j if use else 0
-        q = RIDX[i]
-        tab = q >= 0
-        qq = q if tab else 0
+        jj, use, qq, tab = _lane_rows(i, REFIDX, RIDX)
         s, d = _run_lane_fx(C[i], ST[i], APC[i], TABLES[TIDX[i]], Z[i], RING[i], APS[i], EV[i], TMP[i], MLO[i],
                             MHI[i], EC[i], KEYS[i], GST[i], tj, tml, tal, tn, ck, cp, RTAB[qq], tab, NN[i], H[i], P,
                             GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, False)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from controller.command import SEED_MULTISINE, Command
 from controller.design import STRDesign
 from controller.kernel import DirectSTR
-from controller.laws import LAWS, AdaptiveLaw, LawError
+from controller.laws import LAW_PARAMS, LAWS, AdaptiveLaw, LawError
 from study.metrics import theta_star
 from plant_sim.effects import Effects, Trace, effects_from_config
 from plant_sim.exact import ExactPlant
@@ -106,37 +106,30 @@ def law_from_config(a: AdaptationConfig, name: str | None = None) -> AdaptiveLaw
     if a.normalise and name is None:
         if law not in ("plain", "normalised"):
             raise LawError(f"adaptation.normalise = true is law = \"normalised\", but adaptation.law = {law!r}: "
-                              "give one of them")
+                           "give one of them")
         law = "normalised"
     kw: dict[str, float] = {}
-    if law == "sigma":
-        kw = dict(sigma=a.sigma.sigma)
-    elif law == "switching_sigma":
-        kw = dict(sigma=a.switching_sigma.sigma, m0=a.switching_sigma.m0)
-    elif law == "e_mod":
-        kw = dict(mu=a.e_mod.mu)
-    elif law == "projection":
-        kw = dict(th_max=a.projection.th_max)
-    elif law == "dead_zone":
+    if law == "dead_zone":
         dz = a.dead_zone
         if dz.on not in ("s", "e"):
             raise LawError(f"adaptation.dead_zone.on must be \"s\" (zone in |e'PB|) or \"e\" (zone in |e|), "
-                              f"got {dz.on!r}")
+                           f"got {dz.on!r}")
         if not (dz.width >= 0.0 and math.isfinite(dz.width)):
             raise LawError(f"adaptation.dead_zone.width must be a finite width >= 0, got {dz.width!r}")
         kw = {"s0" if dz.on == "s" else "e0": dz.width}
-    for k, v in kw.items():
-        if not (v > 0.0 and math.isfinite(v)) and law != "dead_zone":
-            raise LawError(f"adaptation.{law}.{k} must be finite and > 0 for law = {law!r}, got {v!r}")
+    elif LAW_PARAMS[law]:
+        table = getattr(a, law)  # [adaptation.<law>], its keys the law's parameter names
+        kw = {k: getattr(table, k) for k in LAW_PARAMS[law]}
+    try:
+        out = AdaptiveLaw(law, **kw)
+    except LawError as exc:  # the law names the parameter; the key is its table's
+        raise LawError(f"adaptation.{law}.{exc}") from None
     if law == "projection":
         n0 = math.sqrt(sum(float(t) ** 2 for t in a.theta0))
-        if not n0 <= kw["th_max"]:
-            raise LawError(f"adaptation.projection.th_max = {kw['th_max']!r} is below |adaptation.theta0| = "
-                              f"{n0:.6g}: the initial gains would start outside the ball they are projected onto")
-    try:
-        return AdaptiveLaw(law, **kw)
-    except LawError as exc:  # pragma: no cover - the checks above name the key first
-        raise LawError(f"adaptation.{law}: {exc}") from None
+        if not n0 <= out.th_max:
+            raise LawError(f"adaptation.projection.th_max = {out.th_max!r} is below |adaptation.theta0| = "
+                           f"{n0:.6g}: the initial gains would start outside the ball they are projected onto")
+    return out
 
 
 def design_from_config(cfg: Config, gamma_scale: float = 1.0, law: str | None = None) -> STRDesign:

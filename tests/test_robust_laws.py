@@ -15,7 +15,7 @@ import pytest
 from controller.kernel import build_coefficients
 from dstr.config import ConfigError, config_from_dict, config_to_dict, load_config
 from study.continuous import simulate_continuous
-from study.robust import drift_config, residual_bound, sigma_envelope, window_max_norm
+from study.robust import drift_config, one_step_remainders, residual_bound, sigma_envelope, window_max_norm
 from study.sampled import run_single
 from study.system import build_system
 
@@ -106,16 +106,8 @@ def test_normalised_law_rises_by_its_continuous_cross_term_not_by_the_sampled_re
 
     def remainders(h, law):
         sys_ = build_system(with_overrides(seed_cfg, h=h), law=law)
-        r = run_single(sys_)
-        V = r.col("V")
-        x, xm = np.c_[r.col("x1"), r.col("x2")], np.c_[r.col("xm1"), r.col("xm2")]
-        e = x - xm
-        R = V[1:] - V[:-1] + h * np.einsum("ij,jk,ik->i", e, sys_.design.Q, e)[:-1]
-        phi = np.c_[x, r.col("r")]
-        pp = np.sum(phi * phi, axis=1)
-        cross = 2.0 * sys_.plant.b * (e @ sys_.design.PB) * np.sum((_theta(r) - sys_.theta_star) * phi, axis=1) \
-            * pp / (1.0 + pp)
-        return np.abs(R).mean(), np.abs(R - h * cross[:-1]).mean()
+        R, cross = one_step_remainders(sys_, run_single(sys_))
+        return np.abs(R).mean(), np.abs(R - cross).mean()
 
     p10, _ = remainders(0.01, "plain")
     p5, _ = remainders(0.005, "plain")
