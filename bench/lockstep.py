@@ -110,18 +110,21 @@ def lockstep_rate(transport: str, duration: float, record: bool = False, log_dir
 
 
 def raw_roundtrip(transport: str, n: int, wait: str = "block") -> dict:
-    """Raw 48-byte frame round trip against a blocking echo peer on ``transport``;
-    ``wait`` is how this side waits for the echo."""
+    """Raw 48-byte frame round trip against a blocking echo peer on ``transport``; ``wait`` is
+    how this side waits for the echo. Both blocking sides park (``bus.transport``), as the
+    lockstep processes do: "block" here is the best blocking path of the transport."""
+    wait = "park" if wait == "block" else wait
     if transport == "inproc":
-        return measure_roundtrip(lambda role: InprocSettings(hub_name="bench-lockstep"), n, wait=wait)
+        return measure_roundtrip(lambda role: InprocSettings(hub_name="bench-lockstep"), n, wait=wait,
+                                 echo_wait="park")
     if transport == "can":
         port = free_udp_port()
-        return measure_roundtrip(lambda role: CanSettings(port=port), n, wait=wait)
+        return measure_roundtrip(lambda role: CanSettings(port=port), n, wait=wait, echo_wait="park")
     with tempfile.TemporaryDirectory(prefix="dstr-b-", dir="/tmp") as tmp:
         ep = {r: unixsock_endpoint(tmp, r) for r in ("main", "echo")}
         other = {"main": "echo", "echo": "main"}
         return measure_roundtrip(lambda role: ZenohSettings(listen=(ep[role],), connect=(ep[other[role]],)), n,
-                                 wait=wait)
+                                 wait=wait, echo_wait="park")
 
 
 def main(argv=None) -> int:

@@ -123,8 +123,9 @@ class CanTransport(Transport):
         the run tag inside each frame).
     subscribe : frozenset of Channel
         Channels to receive; frames with other ids (own sends!) are dropped.
-    wait : {"block", "spin"}
-        "spin" polls the socket with a zero timeout (no thread of ours on the delivery path).
+    wait : {"block", "park", "spin"}
+        "spin" polls the socket with a zero timeout; "park" is "block" (the reader already
+        sleeps in the socket itself: no thread of ours on the delivery path).
     """
 
     CAN_SPIN = True

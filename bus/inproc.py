@@ -69,7 +69,7 @@ class InprocTransport(Transport):
         Run id; only endpoints of the same run share a hub.
     subscribe : frozenset of Channel
         Channels to receive.
-    wait : {"block", "spin"}
+    wait : {"block", "park", "spin"}
         Accepted for the common interface; the hub always blocks (``wait`` reads "block").
     """
 

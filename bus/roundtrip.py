@@ -65,7 +65,7 @@ def measure_roundtrip(
         Longest wait for the echo to come up [s].
     run_id : str, optional
         Run id; a unique one by default.
-    wait, echo_wait : {"block", "spin"}
+    wait, echo_wait : {"block", "park", "spin"}
         How this side and the echo wait for a frame (:mod:`bus.transport`).
 
     Returns

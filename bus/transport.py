@@ -19,7 +19,12 @@ Semantics shared by all backends:
 
 Waiting.  ``wait="block"`` (the default) sleeps in the backend until a frame
 or the timeout: the thread is woken by the backend, which on a virtual
-machine costs most of a round trip.  ``wait="spin"`` busy-polls the backend
+machine costs most of a round trip.  ``wait="park"`` sleeps too, but in the
+backend's own channel, with no thread of ours on the delivery path (Zenoh: one
+thread hand-off per frame instead of two); its timeouts are honoured within
+:data:`PARK_SLACK_S`, so it is for waits whose timeouts are coarse (the
+lockstep loop's), never for a timed wait inside a period.  A backend without
+such a channel (in-process, CAN) blocks.  ``wait="spin"`` busy-polls the backend
 without sleeping until a frame or the timeout: no wake-up, at the price of
 one CPU kept at 100 % while waiting.  A backend that cannot spin without
 starving its own delivery (the in-process hub, whose sender is a thread of
@@ -45,10 +50,13 @@ from bus.settings import CanSettings, InprocSettings, ZenohSettings
 if TYPE_CHECKING:
     from bus.settings import TransportSettings
 
-__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout", "channel_index", "WAITS"]
+__all__ = ["Channel", "Received", "Transport", "open_transport", "check_timeout", "channel_index", "WAITS",
+           "PARK_SLACK_S"]
 
 #: Receive wait modes (see the module doc).
-WAITS = ("block", "spin")
+WAITS = ("block", "park", "spin")
+#: Longest a "park" wait may outlast its timeout [s] (the period of the backend's waker)
+PARK_SLACK_S = 0.01
 
 
 class Channel(enum.Enum):
@@ -130,13 +138,15 @@ class Transport(abc.ABC):
         Run this endpoint belongs to.
     subscribe : frozenset of Channel
         Channels :meth:`recv` returns.
-    wait : {"block", "spin"}
+    wait : {"block", "park", "spin"}
         How :meth:`recv` waits (module doc); fixed for the transport's life.
     """
 
     #: Whether the backend delivers while its reader busy-polls (no interpreter thread of ours
     #: needed on the delivery path); a backend that cannot blocks in "spin" mode.
     CAN_SPIN = False
+    #: Whether the backend has a "park" wait (module doc); one that has not blocks instead.
+    CAN_PARK = False
 
     def __init__(self, run_id: str, subscribe: frozenset[Channel], wait: str = "block") -> None:
         if wait not in WAITS:
@@ -148,8 +158,8 @@ class Transport(abc.ABC):
             raise TransportConfigError("subscribe: must contain only Channel members")
         self.run_id = run_id
         self.subscribe = subscribe
-        #: the wait mode in effect: "spin" only where the backend can
-        self.wait = "spin" if wait == "spin" and self.CAN_SPIN else "block"
+        #: the wait mode in effect: "spin" and "park" only where the backend can
+        self.wait = wait if (wait == "spin" and self.CAN_SPIN) or (wait == "park" and self.CAN_PARK) else "block"
         self._state = "new"  # new -> open -> closed
         self._lock = threading.Lock()
         # frames of other channels taken by poll_latest_into, for recv
@@ -349,7 +359,7 @@ def open_transport(
         Run identifier (part of keys / hub name; frames also carry its tag).
     subscribe : frozenset of Channel
         Channels to receive.
-    wait : {"block", "spin"}
+    wait : {"block", "park", "spin"}
         How :meth:`Transport.recv` waits (module doc).
     **backend
         Options of the chosen backend only (e.g. Zenoh's ``queue_frames``).

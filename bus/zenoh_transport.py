@@ -45,7 +45,7 @@ import zenoh
 
 from bus.errors import TransportConfigError, TransportError
 from bus.settings import ZenohSettings, is_loopback_endpoint
-from bus.transport import Channel, Received, Transport, channel_index
+from bus.transport import PARK_SLACK_S, Channel, Received, Transport, channel_index
 
 __all__ = ["ZenohTransport", "zenoh_config", "effective_settings", "key_expr", "CLOSE_WAIT_S"]
 
@@ -54,9 +54,13 @@ _BAD_CHUNK_CHARS = set("*$?#/ \t\r\n")
 BLOCK_CLOSE_US = 1_000_000
 #: ``queue/size/data`` [batches of up to 64 KiB]
 TX_QUEUE_BATCHES = 16
-#: capacity of the subscriber's FIFO in "spin" mode [frames]; when full, zenoh's receive
-#: thread waits for room (backpressure, never a drop). Lockstep has 1-2 frames in flight.
+#: capacity of the subscriber's FIFO in "spin" and "park" modes [frames]; when full, zenoh's
+#: receive thread waits for room (backpressure, never a drop). Lockstep has 1-2 frames in flight.
 FIFO_FRAMES = 4096
+#: "park": the key chunk of the session-local wake-up a parked reader's waker publishes. It
+#: contains C, P and O, so every subscription of :func:`_subscription` matches it, and it is
+#: published with ``Locality.SESSION_LOCAL``: it never leaves the process.
+WAKE_CHUNK = "CPO_wake"
 _DIRECT = (bytes, bytearray)  # payload types zenoh.put takes without a copy of ours
 #: Longest wait [s] for a session to close. Zenoh's own bound is 10 s (its close builder's
 #: default, not settable from Python): a peer that is alive but not reading (a frozen recorder)
@@ -251,14 +255,19 @@ class ZenohTransport(Transport):
     ring_frames : int
         "block" only: preallocated slots (:data:`RING_SLOT` bytes each) the first
         ``ring_frames - 1`` queued frames wait in; a longer backlog queues frame objects.
-    wait : {"block", "spin"}
-        "block": a Python callback on zenoh's thread queues each frame and wakes the reader.
-        "spin": frames wait in zenoh's own FIFO (no Python thread on the delivery path, so
-        the reader's busy poll never competes for the interpreter lock) and are taken by
-        ``try_recv``.
+    wait : {"block", "park", "spin"}
+        "block": a Python callback (on a thread of zenoh-python's) queues each frame and wakes
+        the reader: two thread hand-offs per frame, timeouts exact.
+        "spin" and "park": frames wait in zenoh's own FIFO (no Python thread on the delivery
+        path), taken by ``try_recv`` ("spin": a busy poll that never competes for the
+        interpreter lock) or by a blocking ``recv`` ("park": one hand-off per frame). Zenoh's
+        blocking ``recv`` has no timeout, so a parked reader is woken at its deadline by a
+        waker thread (period :data:`~bus.transport.PARK_SLACK_S`) that publishes a
+        session-local wake-up (:data:`WAKE_CHUNK`) into the same FIFO.
     """
 
     CAN_SPIN = True
+    CAN_PARK = True
 
     def __init__(self, settings: ZenohSettings, run_id: str,
                  subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0,
@@ -282,7 +291,14 @@ class ZenohTransport(Transport):
         self._publishers: dict[Channel, Any] = {}
         self._by_index: tuple = ()  # publishers in channel_index order (the send path)
         self._subscribers: list[Any] = []
-        self._fifo = None  # the subscriber's FIFO handler in "spin" mode
+        self._fifo = None  # the subscriber's FIFO handler in "spin" and "park" modes
+        self._wake_key = ""  # "park": the waker's key expression
+        self._wake_pub = None
+        self._waker = None  # "park": the waker thread
+        self._waker_stop = None
+        #: "park": the monotonic deadline [s] of the reader's blocking recv (0: not parked).
+        #: Written by the reader, read by the waker: a float attribute, no lock needed.
+        self._park_deadline = 0.0
         self._ring: _Ring | None = None  # "block": the preallocated slots frames wait in
         self._by_key: dict[str, Channel] = {}
 
@@ -337,12 +353,14 @@ class ZenohTransport(Transport):
                             put((ch, data, _now()))
 
                 key = _subscription(self.settings, self.run_id, self.subscribe)
-                if self.wait == "spin":
+                if self.wait != "block":
                     sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
                     self._fifo = sub
                 else:
                     sub = self._session.declare_subscriber(key, on_sample)
                 self._subscribers.append(sub)
+                if self.wait == "park":
+                    self._start_waker()
             # One publisher per channel, declared up front and reused;
             # express skips batching (one frame per control step), BLOCK
             # waits for queue room instead of dropping (see module doc).
@@ -354,8 +372,37 @@ class ZenohTransport(Transport):
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
 
+    def _start_waker(self) -> None:
+        import threading
+
+        self._wake_key = f"{self.settings.key_prefix}/{self.run_id}/{WAKE_CHUNK}"
+        pub = self._wake_pub = self._session.declare_publisher(
+            self._wake_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        stop = self._waker_stop = threading.Event()
+
+        def wake_loop(_now=time.monotonic) -> None:
+            fired = 0.0  # one wake-up per deadline: a reader that loops sets a new one
+            while not stop.wait(PARK_SLACK_S):
+                d = self._park_deadline
+                if d and d != fired and _now() >= d:
+                    fired = d
+                    try:
+                        pub.put(b"")
+                    except zenoh.ZError:  # the session is closing
+                        return
+
+        self._waker = threading.Thread(target=wake_loop, name="dstr-zenoh-waker", daemon=True)
+        self._waker.start()
+
     def _close(self) -> None:
+        if self._waker is not None:
+            self._waker_stop.set()
+            self._waker.join(1.0)
+            self._waker = None
         ents = [*self._publishers.values(), *self._subscribers]
+        if self._wake_pub is not None:
+            ents.append(self._wake_pub)
+            self._wake_pub = None
         self._publishers.clear()
         self._by_index = ()
         self._subscribers.clear()
@@ -390,14 +437,29 @@ class ZenohTransport(Transport):
 
     def _recv(self, timeout: float) -> Received | None:
         fifo = self._fifo
-        if fifo is not None:  # "spin": the base class polls; never blocks here
+        if fifo is not None:  # "spin" (the base class polls: timeout 0) and "park"
+            deadline = 0.0
             while True:
                 sample = fifo.try_recv()
                 if sample is None:
-                    return None
+                    if timeout <= 0.0:
+                        return None
+                    now = time.monotonic()
+                    if not deadline:
+                        deadline = now + timeout
+                    elif now >= deadline:
+                        return None
+                    self._park_deadline = deadline  # the waker wakes us by then
+                    try:
+                        sample = fifo.recv()
+                    except zenoh.ZError:  # the session closed under us
+                        return None
+                    finally:
+                        self._park_deadline = 0.0
                 ch = self._by_key.get(str(sample.key_expr))
                 if ch is not None:
                     return Received(ch, sample.payload.to_bytes(), time.time_ns())
+                # a wake-up (possibly a late one, for an earlier deadline): round again
         try:
             if timeout <= 0.0:
                 if self._queue.empty():  # a raised queue.Empty would allocate on every empty poll

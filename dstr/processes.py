@@ -338,8 +338,15 @@ def cmd_process(args: argparse.Namespace) -> int:
         return run_recorder(cfg, config_to_dict(cfg), plan["record"], args.run_id, args.log, args.out,
                             on_loop_end=ignore_stop_signals, effects=getattr(args, "effects", None))
     # only the lockstep plant spins: one busy-polling side removes the round trip's wake-up,
-    # two would starve the transports' threads on a 2-CPU host
-    wait = lockstep_wait(cfg) if role == "plant" and cfg.run.mode == "lockstep" else "block"
+    # two would starve the transports' threads on a 2-CPU host. A blocking lockstep process
+    # parks (its timeouts are coarse: the peer timeout, the retransmission); a real-time one
+    # blocks, because it waits for instants inside a period.
+    if cfg.run.mode != "lockstep":
+        wait = "block"
+    elif role == "plant" and lockstep_wait(cfg) == "spin":
+        wait = "spin"
+    else:
+        wait = "park"
     with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode), wait) as tr:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)

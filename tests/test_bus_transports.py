@@ -92,15 +92,19 @@ def _drain(tr, seconds: float) -> list[Received]:
 
 # --- all backends, endpoints in this process ----------------------------------------
 
-@pytest.mark.parametrize("wait", ["block", "spin"])
+#: the wait in effect per backend and wait asked for: the hub's sender is a thread of this
+#: interpreter, so it never spins; only Zenoh has a channel of its own to park in (module doc)
+WAIT_IN_EFFECT = {("inproc", "spin"): "block", ("inproc", "park"): "block", ("can", "park"): "block"}
+
+
+@pytest.mark.parametrize("wait", ["block", "park", "spin"])
 @pytest.mark.parametrize("kind", BACKENDS)
 def test_send_recv_both_directions(kind, wait, sockdir):
     run = _run_id()
     sa, sb = _pair(kind, sockdir)
     with open_transport(sa, run, frozenset({Channel.MEAS}), wait) as a, \
             open_transport(sb, run, frozenset({Channel.ACT, Channel.TELE}), wait) as b:
-        # the hub's sender is a thread of this interpreter: it never spins (module doc)
-        assert a.wait == b.wait == ("block" if kind == "inproc" else wait)
+        assert a.wait == b.wait == WAIT_IN_EFFECT.get((kind, wait), wait)
         before = time.time_ns()
         got = _send_until_received(b, a, Channel.MEAS, _meas(run, 1))
         assert got.channel is Channel.MEAS and isinstance(got.data, bytes)
@@ -194,6 +198,45 @@ def test_spinning_reader_gets_every_frame_in_send_order(kind, sockdir):
             if rx is not None:
                 got.append((rx.channel, codec.decode(rx.data, tag).seq))
         assert got == sent
+
+
+def test_a_parked_zenoh_reader_never_returns_early_and_loses_no_frame_to_its_wake_ups(sockdir):
+    """"park" waits in zenoh's own FIFO and is woken at its deadline by a session-local wake-up:
+    a timeout is never cut short (a late wake-up of an earlier wait included), and frames that
+    arrive among many wake-ups (waits shorter than the waker's period) all arrive, in order."""
+    from bus.transport import PARK_SLACK_S
+
+    run = _run_id()
+    tag = codec.run_tag_for(run)
+    sa, sb = _pair("zenoh", sockdir)
+    with open_transport(sa, run, frozenset({Channel.MEAS}), "park") as a, \
+            open_transport(sb, run, frozenset({Channel.ACT})) as b:
+        assert a.wait == "park"
+        _send_until_received(b, a, Channel.MEAS, _meas(run, 0))
+        _drain(a, 0.2)
+        for timeout in (0.0, 0.5 * PARK_SLACK_S, 0.03, 0.1, 0.03):
+            t0 = time.monotonic()
+            assert a.recv(timeout) is None
+            assert time.monotonic() - t0 >= timeout
+        n = 300
+
+        def send() -> None:
+            for seq in range(1, n + 1):
+                b.send(Channel.MEAS, _meas(run, seq))
+                if seq % 10 == 0:
+                    time.sleep(0.003)  # frames among the wake-ups, not all in one burst
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        got = []
+        deadline = time.monotonic() + 20.0
+        while len(got) < n and time.monotonic() < deadline:
+            rx = a.recv(0.2 * PARK_SLACK_S)
+            if rx is not None:
+                got.append(codec.decode(rx.data, tag).seq)
+        sender.join(5.0)
+        assert got == list(range(1, n + 1))
+        assert a.recv(0.05) is None  # nothing else was queued: a wake-up is never a frame
 
 
 @contextlib.contextmanager
