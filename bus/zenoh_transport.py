@@ -255,6 +255,13 @@ class ZenohTransport(Transport):
     ring_frames : int
         "block" only: preallocated slots (:data:`RING_SLOT` bytes each) the first
         ``ring_frames - 1`` queued frames wait in; a longer backlog queues frame objects.
+    take_period_s : float
+        "block" only: 0 (the default) runs the callback for each frame as it arrives. A period
+        > 0 [s] is for a reader that wants throughput, not latency (the recorder): frames wait
+        in zenoh's own FIFO and a taker thread moves them, every period, in one batch, into
+        the same bounded queue (a full one still drops and counts). No thread of ours wakes
+        per frame; a frame's ``recv_ns`` is when it was taken, up to one period after it
+        arrived.
     wait : {"block", "park", "spin"}
         "block": a Python callback (on a thread of zenoh-python's) queues each frame and wakes
         the reader: two thread hand-offs per frame, timeouts exact.
@@ -271,8 +278,11 @@ class ZenohTransport(Transport):
 
     def __init__(self, settings: ZenohSettings, run_id: str,
                  subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0,
-                 ring_frames: int = RING_FRAMES) -> None:
+                 ring_frames: int = RING_FRAMES, take_period_s: float = 0.0) -> None:
         super().__init__(run_id, subscribe, wait)
+        if not (isinstance(take_period_s, (int, float)) and 0.0 <= take_period_s <= 1.0):
+            raise TransportConfigError(f"take_period_s: must be a number in [0, 1] s, got {take_period_s!r}")
+        self.take_period_s = float(take_period_s)
         if not (isinstance(queue_frames, int) and queue_frames >= 0):
             raise TransportConfigError(f"queue_frames: must be an int >= 0, got {queue_frames!r}")
         if not (isinstance(ring_frames, int) and ring_frames >= 2):
@@ -296,6 +306,7 @@ class ZenohTransport(Transport):
         self._wake_pub = None
         self._waker = None  # "park": the waker thread
         self._waker_stop = None
+        self._taker = None  # "block" with take_period_s: the taker thread
         #: "park": the monotonic deadline [s] of the reader's blocking recv (0: not parked).
         #: Written by the reader, read by the waker: a float attribute, no lock needed.
         self._park_deadline = 0.0
@@ -356,6 +367,9 @@ class ZenohTransport(Transport):
                 if self.wait != "block":
                     sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
                     self._fifo = sub
+                elif self.take_period_s > 0.0:
+                    sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
+                    self._start_taker(sub, on_sample)
                 else:
                     sub = self._session.declare_subscriber(key, on_sample)
                 self._subscribers.append(sub)
@@ -371,6 +385,22 @@ class ZenohTransport(Transport):
             self._by_index = tuple(self._publishers[ch] for ch in Channel)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
+
+    def _start_taker(self, fifo, on_sample) -> None:
+        import threading
+
+        stop = self._waker_stop = threading.Event()
+        period = self.take_period_s
+
+        def take_loop() -> None:
+            take = fifo.try_recv
+            while not stop.wait(period):
+                # everything that came in during the period, in arrival order, in one go
+                while (sample := take()) is not None:
+                    on_sample(sample)
+
+        self._taker = threading.Thread(target=take_loop, name="dstr-zenoh-taker", daemon=True)
+        self._taker.start()
 
     def _start_waker(self) -> None:
         import threading
@@ -395,10 +425,12 @@ class ZenohTransport(Transport):
         self._waker.start()
 
     def _close(self) -> None:
-        if self._waker is not None:
-            self._waker_stop.set()
-            self._waker.join(1.0)
-            self._waker = None
+        for name in ("_waker", "_taker"):
+            thread = getattr(self, name)
+            if thread is not None:
+                self._waker_stop.set()
+                thread.join(1.0)
+                setattr(self, name, None)
         ents = [*self._publishers.values(), *self._subscribers]
         if self._wake_pub is not None:
             ents.append(self._wake_pub)

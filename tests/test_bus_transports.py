@@ -251,11 +251,15 @@ def _zenoh_meas_link(sockdir: str, run: str, name: str = "x", **backend):
         yield a, b
 
 
-def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir):
+@pytest.mark.parametrize("take_period_s", [0.0, 0.005])
+def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir, take_period_s):
     """A reader that never reads (a starved recorder) holds at most ``queue_frames`` frames: the
-    oldest stay, in order, and every later one is counted as dropped, so the log can say so."""
+    oldest stay, in order, and every later one is counted as dropped, so the log can say so;
+    whether each frame is queued as it arrives or taken in batches (the recorder's
+    ``take_period_s``)."""
     run = _run_id()
-    with _zenoh_meas_link(sockdir, run, queue_frames=10) as (a, b):
+    with _zenoh_meas_link(sockdir, run, queue_frames=10, take_period_s=take_period_s) as (a, b):
+        assert a.take_period_s == take_period_s
         for seq in range(1, 51):
             b.send(Channel.MEAS, _meas(run, seq))
         deadline = time.monotonic() + 10.0
@@ -266,6 +270,8 @@ def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir
         assert got == list(range(1, 11))
     with pytest.raises(TransportConfigError, match="queue_frames"):
         open_transport(_pair("zenoh", sockdir)[0], run, frozenset({Channel.MEAS}), queue_frames=-1)
+    with pytest.raises(TransportConfigError, match="take_period_s"):
+        open_transport(_pair("zenoh", sockdir)[0], run, frozenset({Channel.MEAS}), take_period_s=-0.1)
 
 
 def test_zenoh_backlog_waits_in_preallocated_slots_in_order(sockdir):
