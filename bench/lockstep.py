@@ -9,9 +9,9 @@ Usage::
 The seed config (h = 1 ms, 40 s: 40,001 lockstep steps) runs with the plant and the
 controller as separate processes (inproc: two threads) and no recorder, once per plant
 wait mode (``run.lockstep_wait``). The raw round trip is `bus.roundtrip.measure_roundtrip`
-against an echo process over the same transport, with this side blocking and with this side
-spinning (the echo blocks, as the controller does): the spinning figure is the wire's rate on
-this machine. Medians over ``--repeat`` runs, all in the same invocation.
+against an echo process over the same transport, with this side parking (the best blocking wait,
+``bus.transport``) and with this side spinning; the echo parks, as the lockstep controller does.
+Medians over ``--repeat`` runs, all in the same invocation.
 
 The breakdown splits one step of the median run with the timestamps the services keep
 (``time.time_ns``, one clock on one host): measurement on the wire (plant send -> controller
