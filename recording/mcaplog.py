@@ -10,7 +10,7 @@ Clock: every timestamp is ``time.time_ns()`` (CLOCK_REALTIME, ns since the
 Unix epoch) of the process that took it, so times from the plant, the
 controller and the recorder on one host are comparable:
 
-* ``log_time`` - when the recorder received the frame;
+* ``log_time`` - when the recorder took the frame off the bus (docs/logging.md);
 * ``publish_time`` - when the sender sent it (``send_ns`` on the wire);
 * in the body: ``send_ns``, and for actuations ``meas_recv_ns`` (controller
   received the measurement) and ``step_ns`` (kernel compute time).
