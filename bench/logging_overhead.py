@@ -1,13 +1,15 @@
-"""Lockstep throughput with and without the MCAP recorder.
+"""Lockstep throughput with and without the MCAP recorder, per log compression, and the log's size.
 
 Usage::
 
-    python bench/logging_overhead.py [--json] [--duration S] [--repeat R]
+    python bench/logging_overhead.py [--json] [--duration S] [--repeat R] [--transports zenoh,can]
+                                     [--compressions none,zstd,lz4]
 
-Runs the seed config over each bus transport with and without the recorder
-process (alternating, medians over ``--repeat``) and prints the cost of
-logging as a fraction of lockstep throughput, plus the recorder's message
-counts (no drops expected).
+Runs the seed config over each bus transport without the recorder and with it, once per chunk
+compression (``log.compression``), interleaved, medians over ``--repeat``. Prints the cost of
+logging as a fraction of lockstep throughput, the log's size and what that makes per hour at the
+config's rate (bytes / (samples x h) x 3600 s), and the messages missing from each log (none
+expected).
 """
 
 from __future__ import annotations
@@ -33,29 +35,47 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--transports", default="zenoh,can")
+    ap.add_argument("--compressions", default="none,zstd,lz4", help="log.compression values to run")
     args = ap.parse_args(argv)
+    comps = [c for c in args.compressions.split(",") if c]
+    h = 0.001  # the seed config's period
     rows = {}
     with tempfile.TemporaryDirectory(prefix="dstr-blog-") as tmp:
         for tr in args.transports.split(","):
-            off, on, missing = [], [], []
+            off = []
+            on = {c: {"rates": [], "bytes": [], "missing": []} for c in comps}
             for _ in range(args.repeat):
                 off.append(lockstep_rate(tr, args.duration)["steps_per_s"])
-                r = lockstep_rate(tr, args.duration, record=True, log_dir=tmp)
-                on.append(r["steps_per_s"])
-                a = log_arrays(read_log(r["log"]))
-                missing.append(sum(len(v) for v in a.missing.values()) + (r["steps"] - a.n) * 3)
-                Path(r["log"]).unlink()
-            m_off, m_on = statistics.median(off), statistics.median(on)
-            rows[tr] = {"without_recorder_steps_per_s": m_off, "with_recorder_steps_per_s": m_on,
-                        "cost_fraction": 1.0 - m_on / m_off, "runs_without": [round(v) for v in off],
-                        "runs_with": [round(v) for v in on], "messages_missing_in_log": missing}
+                for c in comps:
+                    r = lockstep_rate(tr, args.duration, record=True, log_dir=tmp, compression=c)
+                    on[c]["rates"].append(r["steps_per_s"])
+                    a = log_arrays(read_log(r["log"]))
+                    on[c]["missing"].append(sum(len(v) for v in a.missing.values()) + (r["steps"] - a.n) * 3)
+                    on[c]["bytes"].append(Path(r["log"]).stat().st_size)
+                    Path(r["log"]).unlink()
+            m_off = statistics.median(off)
+            row = {"without_recorder_steps_per_s": m_off, "runs_without": [round(v) for v in off],
+                   "steps": int(round(args.duration / h)) + 1}
+            for c in comps:
+                m_on = statistics.median(on[c]["rates"])
+                size = statistics.median(on[c]["bytes"])
+                row[c] = {"with_recorder_steps_per_s": m_on, "cost_fraction": 1.0 - m_on / m_off,
+                          "runs_with": [round(v) for v in on[c]["rates"]], "log_bytes": size,
+                          "bytes_per_hour": size / (row["steps"] * h) * 3600.0,
+                          "messages_missing_in_log": on[c]["missing"]}
+            rows[tr] = row
     if args.json:
         print(json.dumps({"logging": rows}))
     else:
-        print(f"{'transport':<10} {'no recorder steps/s':>20} {'recorder steps/s':>17} {'cost':>7} {'missing msgs':>13}")
+        print(f"{'transport':<10} {'compression':<12} {'no recorder steps/s':>20} {'recorder steps/s':>17} "
+              f"{'cost':>7} {'log MB':>8} {'GB/hour':>8} {'missing msgs':>13}")
         for tr, r in rows.items():
-            print(f"{tr:<10} {r['without_recorder_steps_per_s']:>20,.0f} {r['with_recorder_steps_per_s']:>17,.0f} "
-                  f"{100 * r['cost_fraction']:>6.1f}% {str(r['messages_missing_in_log']):>13}")
+            for c in comps:
+                q = r[c]
+                print(f"{tr:<10} {c:<12} {r['without_recorder_steps_per_s']:>20,.0f} "
+                      f"{q['with_recorder_steps_per_s']:>17,.0f} {100 * q['cost_fraction']:>6.1f}% "
+                      f"{q['log_bytes'] / 1e6:>8.2f} {q['bytes_per_hour'] / 1e9:>8.3f} "
+                      f"{str(q['messages_missing_in_log']):>13}")
     return 0
 
 

@@ -21,6 +21,8 @@ from typing import Any
 __all__ = [
     "ConfigError",
     "PlantConfig",
+    "LogConfig",
+    "LOG_COMPRESSIONS",
     "ActuatorDynamicsConfig",
     "LossConfig",
     "NetworkConfig",
@@ -393,6 +395,23 @@ class RunConfig:
     window_samples: int = 131072
 
 
+#: values of ``log.compression`` (MCAP chunk compression)
+LOG_COMPRESSIONS = ("zstd", "lz4", "none")
+#: bounds of ``log.chunk_kib`` [KiB]
+LOG_CHUNK_KIB = (1, 65536)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """The MCAP log's chunks: compression (``"zstd"``, ``"lz4"`` or ``"none"``) and the size a
+    chunk is closed at [KiB of records before compression]. The recorder also closes a chunk
+    every 50 ms, so at 1 kHz a chunk holds about 30 KiB whatever the size; what a SIGKILL loses
+    is bounded by that flush."""
+
+    compression: str = "zstd"
+    chunk_kib: int = 32
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """Sample periods and latencies (s) of `dstr sweep`."""
@@ -430,6 +449,7 @@ class Config:
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -823,6 +843,12 @@ def validate(cfg: Config) -> None:
     if not MIN_WINDOW_SAMPLES <= r.window_samples <= MAX_SAMPLES:
         raise ConfigError(f"run.window_samples must be in {MIN_WINDOW_SAMPLES:,}..{MAX_SAMPLES:,} (samples a run "
                           f"with simulation.duration = inf keeps), got {r.window_samples!r}")
+    lg = cfg.log
+    if lg.compression not in LOG_COMPRESSIONS:
+        raise ConfigError(f"log.compression must be one of {', '.join(repr(c) for c in LOG_COMPRESSIONS)}, "
+                          f"got {lg.compression!r}")
+    if not LOG_CHUNK_KIB[0] <= lg.chunk_kib <= LOG_CHUNK_KIB[1]:
+        raise ConfigError(f"log.chunk_kib must be in {LOG_CHUNK_KIB[0]}..{LOG_CHUNK_KIB[1]} (KiB), got {lg.chunk_kib!r}")
     if not 1 <= r.timeout_periods <= MAX_SAMPLES:
         raise ConfigError(f"run.timeout_periods must be in 1..{MAX_SAMPLES:,} (periods), got {r.timeout_periods!r}")
     if r.mode == "realtime" and not r.timeout_periods * s.h <= MAX_WAIT_S:

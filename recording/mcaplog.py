@@ -124,6 +124,9 @@ class LogWriter:
         Output file (a ``.mcap``).
     chunk_size : int
         Chunk size target (bytes).
+    compression : {"none", "zstd", "lz4"}
+        Chunk compression (MCAP's own; readers decompress it). A chunk is compressed whole
+        when it is closed, so what a SIGKILL leaves readable is the same: every complete chunk.
     spool_index : bool
         Keep the chunk index (one record per chunk, ~600 B in memory each: at 20
         chunks/s some 40 MB an hour) in a temporary file until the summary is
@@ -139,17 +142,23 @@ class LogWriter:
     sleeps that long (a slow disk, for drills).
     """
 
-    def __init__(self, path, chunk_size: int = 32 * 1024, spool_index: bool = False) -> None:
+    def __init__(self, path, chunk_size: int = 32 * 1024, spool_index: bool = False,
+                 compression: str = "none") -> None:
         import os
 
         from mcap.writer import CompressionType, Writer
+
+        kinds = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+        if compression not in kinds:
+            raise ValueError(f"compression must be one of {', '.join(kinds)}, got {compression!r}")
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # unbuffered, through a sink that counts what the OS accepted: after a failed write the
         # log knows which samples are on disk
         self._f = _Sink(open(self.path, "wb", buffering=0))
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression])
+        self.compression = compression
         #: True when the chunk index is spooled to disk (the mcap writer allowed it)
         self.index_spooled = spool_index and _spool_chunk_index(self._w)
         self._closed = False

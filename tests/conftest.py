@@ -17,6 +17,18 @@ from study.system import build_system
 ROOT = Path(__file__).resolve().parent.parent
 
 
+#: A config file's ``[log]`` for logs whose bytes a test reads as they grow (a size that stands
+#: for a number of samples, a disk quota, a byte to alter): chunks stored uncompressed.
+UNCOMPRESSED_TOML = '[log]\ncompression = "none"\n'
+
+
+def uncompressed(cfg):
+    """``cfg`` with ``log.compression = "none"`` (see :data:`UNCOMPRESSED_TOML`)."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, log=dataclasses.replace(cfg.log, compression="none"))
+
+
 @pytest.fixture(scope="session")
 def seed_cfg():
     return load_config(ROOT / "configs" / "default.toml")
@@ -138,7 +150,9 @@ CASES = {"seed_2s": dict(duration=2.0), "h5ms_tau2.5ms": dict(h=0.005, tau=0.002
 
 @pytest.fixture(scope="session")
 def lockstep_runs(seed_cfg, tmp_path_factory):
-    """One lockstep run per (case, transport); the bus runs are recorded to MCAP."""
+    """One lockstep run per (case, transport); the bus runs are recorded to MCAP, uncompressed,
+    so that a test can alter one frame's bytes in the file (every other recorded run of the
+    suite uses the default compression)."""
     from dstr.config import with_overrides
     from dstr.launcher import run
 
@@ -146,7 +160,7 @@ def lockstep_runs(seed_cfg, tmp_path_factory):
     out = {}
     for case, over in CASES.items():
         for tr in TRANSPORTS:
-            cfg = with_overrides(seed_cfg, transport=tr, **over)
+            cfg = uncompressed(with_overrides(seed_cfg, transport=tr, **over))
             rec = tr != "inproc"
             o = run(cfg, record=rec, log=str(logs / f"{case}-{tr}.mcap") if rec else None)
             out[case, tr] = (cfg, o)

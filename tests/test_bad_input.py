@@ -292,6 +292,10 @@ def test_inf_values(tmp_path, cli, command, keys, needles):
 WRONG_TYPE = [
     (dict(run__lockstep_wait="poll"), ("run.lockstep_wait must be one of", "'poll'")),
     (dict(run__lockstep_wait=1), ("run.lockstep_wait", "int")),
+    (dict(log__compression="gzip"), ("log.compression must be one of", "'gzip'")),
+    (dict(log__compression=3), ("log.compression", "int")),
+    (dict(log__chunk_kib=0), ("log.chunk_kib must be in 1..65536", "0")),
+    (dict(log__chunk_kib=1.5), ("log.chunk_kib", "float")),
     (dict(simulation__duration="abc"), ("simulation.duration must be a number", "str")),
     (dict(simulation__duration=True), ("simulation.duration must be a number", "bool")),
     (dict(simulation__duration={"a": 1.0}), ("simulation.duration must be a number", "dict")),

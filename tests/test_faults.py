@@ -50,7 +50,7 @@ from dstr.summary import summary_text
 from recording.mcaplog import read_log
 from study.sampled import run_single
 from study.system import build_system
-from tests.conftest import ROOT, alive, children_of, run_all_at_once
+from tests.conftest import ROOT, alive, children_of, run_all_at_once, uncompressed
 
 # long enough that a busy CPU's stalls (a second, under a parallel suite) are not a lost peer
 PEER_TIMEOUT = 1.5
@@ -68,7 +68,8 @@ def _cfg(seed_cfg, transport: str, tmp: Path | None = None, limits: dict | None 
     run_over.setdefault("startup_timeout_s", 20.0)
     if tmp is not None:
         run_over.setdefault("log_dir", str(tmp))
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, **run_over))
+    # uncompressed: _wait_for_log reads the log's size as a number of samples
+    cfg = uncompressed(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, **run_over)))
     if limits:
         cfg = dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, **limits))
     return cfg

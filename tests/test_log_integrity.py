@@ -25,7 +25,7 @@ from recording.mcaplog import FLUSH_DELAY_ENV, read_log
 from recording.seqranges import SeqRanges, missing_ranges, ranges_of
 from study.sampled import run_single
 from study.system import build_system
-from tests.conftest import ROOT, dstr_main
+from tests.conftest import ROOT, UNCOMPRESSED_TOML, dstr_main
 
 BUS = ("zenoh", "can")
 
@@ -56,7 +56,10 @@ def small_disk(tmp_path):
 @pytest.mark.parametrize("transport", BUS)
 def test_a_full_disk_says_where_the_log_stops_and_keeps_the_prefix(small_disk, transport):
     log = small_disk / "run.mcap"
-    p = _dstr("run", "--transport", transport, "--duration", "2", "--log", str(log), "--json")
+    # uncompressed: 2,001 samples (~1.3 MB) cannot fit the 512 KiB disk
+    cfg = small_disk.parent / f"uncompressed-{transport}.toml"
+    cfg.write_text(UNCOMPRESSED_TOML)
+    p = _dstr("run", "--transport", transport, "--duration", "2", "--log", str(log), "--config", str(cfg), "--json")
     assert p.returncode == EXIT_LOG_INCOMPLETE, (p.returncode, p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr[-3000:]
     out = json.loads(p.stdout)

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from dstr.config import with_overrides
 from dstr.launcher import run
 from recording.mcaplog import TOPICS, read_log
-from tests.conftest import dstr_main
+from tests.conftest import dstr_main, uncompressed
 
 BUS = ("zenoh", "can")
 
@@ -146,7 +146,8 @@ def _run_with_recorder_signal(cfg, log, sig, after_s):
 
 @pytest.mark.parametrize("sig", (signal.SIGINT, signal.SIGTERM))
 def test_recorder_finalises_on_sigint_and_sigterm(seed_cfg, tmp_path, sig):
-    cfg = with_overrides(seed_cfg, transport="can", duration=4.0)  # signalled ~0.5 s in: the loop goes on
+    # uncompressed: the signal waits for a log size that stands for ~150 samples
+    cfg = uncompressed(with_overrides(seed_cfg, transport="can", duration=4.0))  # signalled ~0.5 s in: the loop goes on
     log = tmp_path / "int.mcap"
     o, box = _run_with_recorder_signal(cfg, log, sig, 0.3)
     assert o.exits["record"] == 0, o.exits
@@ -180,6 +181,31 @@ def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["complete_file"] is False and len(got) - 2 <= s["samples"] <= len(got)  # last act/tele may be cut
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd", "lz4"])
+def test_every_chunk_compression_reads_back_the_same_messages(tmp_path, compression):
+    """``log.compression``: the writer compresses every chunk with it, and the log reads back
+    (summary and the recovering stream reader alike) message for message as written."""
+    from recording.mcaplog import LogWriter
+
+    body = '{"seq": %d, "t": %r, "x1": 0.5, "x2": -0.25, "u_applied": 0.0, "send_ns": %d}'
+    path = tmp_path / f"{compression}.mcap"
+    w = LogWriter(path, chunk_size=4096, compression=compression)
+    for k in range(3000):
+        w.write_json("meas", (body % (k, k * 0.001, 1000 + k)).encode(), 2000 + k, 1000 + k, k)
+        if k % 700 == 0:
+            w.flush()
+    w.close()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert {c.compression for c in summary.chunk_indexes} == {"" if compression == "none" else compression}
+    assert len(summary.chunk_indexes) > 4
+    L = read_log(path)
+    assert L.complete and [m["seq"] for m in L.messages["meas"]] == list(range(3000))
+    assert L.messages["meas"][1234] == json.loads(body % (1234, 1234 * 0.001, 2234))
+    with pytest.raises(ValueError, match="compression must be one of"):
+        LogWriter(tmp_path / "bad.mcap", compression="gzip")
 
 
 def test_recorder_json_is_exactly_json_dumps_of_the_frame():

@@ -23,17 +23,21 @@ import numpy as np
 import pytest
 
 from dstr.config import MAX_SAMPLES, ConfigError, load_config, with_overrides
-from tests.conftest import FeederBus
+from tests.conftest import UNCOMPRESSED_TOML, FeederBus
 
 #: Bytes of log per lockstep sample (measurement, actuation, telemetry; measured: ~650).
 LOG_BYTES_PER_SAMPLE = 650
 
 
-def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path]:
+def _start(tmp_path: Path, *args: str, toml: str = "") -> tuple[subprocess.Popen, Path]:
+    """`dstr run --duration inf` with the config ``toml`` (plus an uncompressed log: the waits
+    below read its size as a number of samples)."""
     log = tmp_path / "service.mcap"
+    cfg = tmp_path / "service.toml"
+    cfg.write_text(UNCOMPRESSED_TOML + toml)
     p = subprocess.Popen([sys.executable, "-m", "dstr", "run", "--duration", "inf", "--json", "--log", str(log),
-                          *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+                          "--config", str(cfg), *args], cwd=tmp_path, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
     return p, log
 
 
@@ -118,11 +122,9 @@ def test_realtime_run_until_stopped(tmp_path):
     """Real time over Zenoh until the log holds 150 cycles' actuations, then SIGTERM: stopped, its
     log's completeness reported, no traceback (exit 3 is allowed: on a loaded host the recorder may
     miss frames, and says so)."""
-    cfg = tmp_path / "rt.toml"
     # a loss window of 3 s: a host under load may stall the loop for a while; this test is
     # about how a run ends, not about deadlines
-    cfg.write_text("[run]\ntimeout_periods = 3000\n")
-    p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", "--config", str(cfg))
+    p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", toml="[run]\ntimeout_periods = 3000\n")
     _wait_for_log(p, log, 300 * LOG_BYTES_PER_SAMPLE)
     # the plant's measurements come first (it starts before the controller's loop): stop once the
     # log holds the actuations of 150 cycles, however late a loaded host started the loop
@@ -146,7 +148,7 @@ def test_a_window_bounds_the_processes_arrays(tmp_path):
     from study.system import build_system
 
     f = tmp_path / "window.toml"
-    f.write_text("[simulation]\nduration = inf\n\n[run]\nwindow_samples = 1000\n")
+    f.write_text("[simulation]\nduration = inf\n\n[run]\nwindow_samples = 1000\n\n" + UNCOMPRESSED_TOML)
     cfg = with_overrides(load_config(f), transport="can")
     assert math.isinf(cfg.simulation.duration) and cfg.run.window_samples == 1000
     log = tmp_path / "window.mcap"
