@@ -124,6 +124,8 @@ class LogWriter:
         Output file (a ``.mcap``).
     chunk_size : int
         Chunk size target (bytes).
+    attachments : bool
+        Whether the log will hold attachments; without, it has no attachment index.
     compression : {"none", "zstd", "lz4"}
         Chunk compression (MCAP's own; readers decompress it). A chunk is compressed whole
         when it is closed, so what a SIGKILL leaves readable is the same: every complete chunk.
@@ -143,10 +145,10 @@ class LogWriter:
     """
 
     def __init__(self, path, chunk_size: int = 32 * 1024, spool_index: bool = False,
-                 compression: str = "none") -> None:
+                 compression: str = "none", attachments: bool = True) -> None:
         import os
 
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         kinds = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
         if compression not in kinds:
@@ -157,7 +159,12 @@ class LogWriter:
         # unbuffered, through a sink that counts what the OS accepted: after a failed write the
         # log knows which samples are on disk
         self._f = _Sink(open(self.path, "wb", buffering=0))
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression])
+        # mcap's writer gives every index group a SummaryOffset record, an empty one too, which
+        # independent checkers reject (pymcap-cli doctor: SUMMARY_OFFSET_WITHOUT_GROUP): a log
+        # that will hold no attachment has no attachment index at all
+        index_types = IndexType.ALL if attachments else IndexType.ALL & ~IndexType.ATTACHMENT
+        self._attachments = bool(attachments)
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression], index_types=index_types)
         self.compression = compression
         #: True when the chunk index is spooled to disk (the mcap writer allowed it)
         self.index_spooled = spool_index and _spool_chunk_index(self._w)
@@ -216,6 +223,8 @@ class LogWriter:
 
     def attachment(self, name: str, media_type: str, data: bytes) -> None:
         """Write an attachment record (the realised effects: :data:`EFFECTS_ATTACHMENT`)."""
+        if not self._attachments:
+            raise ValueError("this log was opened with attachments=False (no attachment index)")
         with self._io:
             now = time.time_ns()
             self._w.add_attachment(now, now, name, media_type, data)

@@ -137,7 +137,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     outcome_file = Path(str(out) + ".outcome.json") if out else None
     expected = None
     w = LogWriter(log_path, chunk_size=cfg.log.chunk_kib * 1024, spool_index=service,
-                  compression=cfg.log.compression)
+                  compression=cfg.log.compression, attachments=bool(effects))
     try:
         w.metadata("dstr.config", {"config": json.dumps(cfg_dict)})
         w.metadata("dstr.run", {"run_id": run_id, "transport": cfg.transport.kind, "mode": cfg.run.mode,

@@ -208,6 +208,43 @@ def test_every_chunk_compression_reads_back_the_same_messages(tmp_path, compress
         LogWriter(tmp_path / "bad.mcap", compression="gzip")
 
 
+def _mcap_doctor() -> str | None:
+    """pymcap-cli, an MCAP checker the project did not write: beside this interpreter, or on PATH."""
+    import shutil
+    import sys
+
+    here = Path(sys.executable).parent / "pymcap-cli"
+    return str(here) if here.exists() else shutil.which("pymcap-cli")
+
+
+@pytest.mark.skipif(_mcap_doctor() is None, reason="pymcap-cli is not installed (pip install '.[test]')")
+def test_logs_pass_an_independent_mcap_checker(lockstep_runs, seed_cfg, tmp_path):
+    """`pymcap-cli doctor` checks a log against the MCAP container specification: an uncompressed
+    log without attachments, and a zstd one (the default) holding the realised effects, both with
+    no error and no warning."""
+    import dataclasses
+    import subprocess
+
+    _, o = lockstep_runs["h5ms_tau2.5ms", "zenoh"]
+    cfg = with_overrides(seed_cfg, transport="can", duration=1.0)
+    cfg = dataclasses.replace(cfg, sensor=dataclasses.replace(cfg.sensor, noise_sigma=(0.001, 0.0)),
+                              network=dataclasses.replace(cfg.network, seed=3))
+    assert cfg.log.compression == "zstd"
+    fx = run(cfg, record=True, log=str(tmp_path / "effects.mcap"))
+    assert fx.status == "complete", fx.messages
+    for log, attached in ((o.log, False), (fx.log, True)):
+        with open(log, "rb") as f:
+            assert bool(make_reader(f).get_summary().attachment_indexes) == attached, log
+        p = subprocess.run([_mcap_doctor(), "doctor", "--format", "jsonl", str(log)], capture_output=True,
+                           text=True, timeout=120)
+        lines = [json.loads(ln) for ln in p.stdout.splitlines() if ln.startswith("{")]
+        summary = [d for d in lines if d.get("type") == "summary"]
+        bad = [d for d in lines if d.get("severity") in ("error", "warning")]
+        assert p.returncode == 0 and len(summary) == 1, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
+        assert summary[0]["errors"] == 0 and summary[0]["warnings"] == 0 and not bad, bad
+        assert summary[0]["complete"] is True and summary[0]["messages"] > 0, summary
+
+
 def test_recorder_json_is_exactly_json_dumps_of_the_frame():
     """The recorder's one-step formatter writes the bytes json.dumps would, for every kind."""
     from hypothesis import given, settings, strategies as st
