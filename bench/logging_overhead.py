@@ -23,7 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.lockstep import lockstep_rate  # noqa: E402
+from bench.lockstep import ROOT, lockstep_rate  # noqa: E402
+from dstr.config import load_config  # noqa: E402
 from recording.mcaplog import log_arrays, read_log  # noqa: E402
 
 __all__ = ["main"]
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--compressions", default="none,zstd,lz4", help="log.compression values to run")
     args = ap.parse_args(argv)
     comps = [c for c in args.compressions.split(",") if c]
-    h = 0.001  # the seed config's period
+    h = load_config(ROOT / "configs" / "default.toml").simulation.h  # the config lockstep_rate runs
     rows = {}
     with tempfile.TemporaryDirectory(prefix="dstr-blog-") as tmp:
         for tr in args.transports.split(","):

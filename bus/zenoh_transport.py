@@ -302,11 +302,11 @@ class ZenohTransport(Transport):
         self._by_index: tuple = ()  # publishers in channel_index order (the send path)
         self._subscribers: list[Any] = []
         self._fifo = None  # the subscriber's FIFO handler in "spin" and "park" modes
-        self._wake_key = ""  # "park": the waker's key expression
-        self._wake_pub = None
-        self._waker = None  # "park": the waker thread
-        self._waker_stop = None
-        self._taker = None  # "block" with take_period_s: the taker thread
+        self._wake_pub = None  # "park": the waker's session-local publisher
+        # the transport's own periodic thread, if any: the waker ("park") or the taker ("block"
+        # with take_period_s), and the event that stops it
+        self._helper = None
+        self._helper_stop = None
         #: "park": the monotonic deadline [s] of the reader's blocking recv (0: not parked).
         #: Written by the reader, read by the waker: a float attribute, no lock needed.
         self._park_deadline = 0.0
@@ -364,17 +364,17 @@ class ZenohTransport(Transport):
                             put((ch, data, _now()))
 
                 key = _subscription(self.settings, self.run_id, self.subscribe)
-                if self.wait != "block":
-                    sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
-                    self._fifo = sub
-                elif self.take_period_s > 0.0:
-                    sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
-                    self._start_taker(sub, on_sample)
-                else:
+                if self.wait == "block" and not self.take_period_s:
                     sub = self._session.declare_subscriber(key, on_sample)
+                else:
+                    sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(FIFO_FRAMES))
                 self._subscribers.append(sub)
-                if self.wait == "park":
-                    self._start_waker()
+                if self.wait != "block":
+                    self._fifo = sub
+                    if self.wait == "park":
+                        self._start_waker()
+                elif self.take_period_s:
+                    self._start_taker(sub, on_sample)
             # One publisher per channel, declared up front and reused;
             # express skips batching (one frame per control step), BLOCK
             # waits for queue room instead of dropping (see module doc).
@@ -386,51 +386,53 @@ class ZenohTransport(Transport):
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open zenoh session: {exc}") from exc
 
-    def _start_taker(self, fifo, on_sample) -> None:
+    def _start_helper(self, name: str, period: float, tick) -> None:
+        """Run ``tick()`` every ``period`` [s] on a daemon thread until :meth:`_close` (or until
+        ``tick`` returns False)."""
         import threading
 
-        stop = self._waker_stop = threading.Event()
-        period = self.take_period_s
+        stop = self._helper_stop = threading.Event()
 
-        def take_loop() -> None:
-            take = fifo.try_recv
+        def loop() -> None:
             while not stop.wait(period):
-                # everything that came in during the period, in arrival order, in one go
-                while (sample := take()) is not None:
-                    on_sample(sample)
+                if tick() is False:
+                    return
 
-        self._taker = threading.Thread(target=take_loop, name="dstr-zenoh-taker", daemon=True)
-        self._taker.start()
+        self._helper = threading.Thread(target=loop, name=name, daemon=True)
+        self._helper.start()
+
+    def _start_taker(self, fifo, on_sample) -> None:
+        take = fifo.try_recv
+
+        def tick() -> None:
+            # everything that came in during the period, in arrival order, in one go
+            while (sample := take()) is not None:
+                on_sample(sample)
+
+        self._start_helper("dstr-zenoh-taker", self.take_period_s, tick)
 
     def _start_waker(self) -> None:
-        import threading
-
-        self._wake_key = f"{self.settings.key_prefix}/{self.run_id}/{WAKE_CHUNK}"
         pub = self._wake_pub = self._session.declare_publisher(
-            self._wake_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
-        stop = self._waker_stop = threading.Event()
+            f"{self.settings.key_prefix}/{self.run_id}/{WAKE_CHUNK}", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        fired = [0.0]  # one wake-up per deadline: a reader that loops sets a new one
 
-        def wake_loop(_now=time.monotonic) -> None:
-            fired = 0.0  # one wake-up per deadline: a reader that loops sets a new one
-            while not stop.wait(PARK_SLACK_S):
-                d = self._park_deadline
-                if d and d != fired and _now() >= d:
-                    fired = d
-                    try:
-                        pub.put(b"")
-                    except zenoh.ZError:  # the session is closing
-                        return
+        def tick(_now=time.monotonic) -> bool:
+            d = self._park_deadline
+            if d and d != fired[0] and _now() >= d:
+                fired[0] = d
+                try:
+                    pub.put(b"")
+                except zenoh.ZError:  # the session is closing
+                    return False
+            return True
 
-        self._waker = threading.Thread(target=wake_loop, name="dstr-zenoh-waker", daemon=True)
-        self._waker.start()
+        self._start_helper("dstr-zenoh-waker", PARK_SLACK_S, tick)
 
     def _close(self) -> None:
-        for name in ("_waker", "_taker"):
-            thread = getattr(self, name)
-            if thread is not None:
-                self._waker_stop.set()
-                thread.join(1.0)
-                setattr(self, name, None)
+        if self._helper is not None:
+            self._helper_stop.set()
+            self._helper.join(1.0)
+            self._helper = None
         ents = [*self._publishers.values(), *self._subscribers]
         if self._wake_pub is not None:
             ents.append(self._wake_pub)

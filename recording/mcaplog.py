@@ -165,7 +165,6 @@ class LogWriter:
         index_types = IndexType.ALL if attachments else IndexType.ALL & ~IndexType.ATTACHMENT
         self._attachments = bool(attachments)
         self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression], index_types=index_types)
-        self.compression = compression
         #: True when the chunk index is spooled to disk (the mcap writer allowed it)
         self.index_spooled = spool_index and _spool_chunk_index(self._w)
         self._closed = False

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from dstr.config import with_overrides
+from dstr.config import LOG_COMPRESSIONS, with_overrides
 from dstr.launcher import run
 from recording.mcaplog import TOPICS, read_log
 from tests.conftest import dstr_main, uncompressed
@@ -183,7 +183,7 @@ def test_recorder_sigkill_loses_only_the_last_chunk(seed_cfg, tmp_path):
     assert s["complete_file"] is False and len(got) - 2 <= s["samples"] <= len(got)  # last act/tele may be cut
 
 
-@pytest.mark.parametrize("compression", ["none", "zstd", "lz4"])
+@pytest.mark.parametrize("compression", LOG_COMPRESSIONS)  # every value the config accepts
 def test_every_chunk_compression_reads_back_the_same_messages(tmp_path, compression):
     """``log.compression``: the writer compresses every chunk with it, and the log reads back
     (summary and the recovering stream reader alike) message for message as written."""
