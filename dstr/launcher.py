@@ -515,6 +515,10 @@ def _write_outcome(run_dir: Path, procs: dict, exits: dict, interrupted: str | N
 #: The launcher waits for the recorder while its progress file grows; a recorder that writes
 #: nothing new for this long is hung, not slow [s], and is killed (its log keeps what it flushed).
 RECORDER_STALL_S = 30.0
+#: A pause of the launcher's own polling loop longer than this [s] (a stalled or starved host:
+#: whatever kept the launcher off the CPU kept the recorder off it too) does not count towards
+#: the recorder's stall.
+LAUNCHER_GAP_S = 1.0
 #: How long [s] a stalled recorder is given to write its stacks before it is killed.
 RECORDER_STALL_STACKS_S = 0.5
 #: A recorder that has written its result (its log is final) is killed when it has not exited
@@ -529,8 +533,8 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
     """SIGINT the recorder and wait for it while it makes progress on its backlog.
 
     Progress is the frame count in ``<result>.progress`` (written at every chunk
-    flush) or the appearance of its result file. No progress for ``stall_s``, or
-    ``max_s`` in all, and it is killed; once it has written its result (the log is
+    flush) or the appearance of its result file. No progress for ``stall_s`` (not counting
+    pauses of this loop itself, :data:`LAUNCHER_GAP_S`), or ``max_s`` in all, and it is killed; once it has written its result (the log is
     finalised then) only its bus close is left, and it gets :data:`RECORDER_CLOSE_S` for that.
     """
     from recording.recorder import STACKS_SIGNAL, read_progress
@@ -541,8 +545,13 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
         last = read_progress(result) if result is not None else None
         done_at = None
         why = None
+        prev = start
         while rec.poll() is None:
             now = time.monotonic()
+            if now - prev > LAUNCHER_GAP_S:  # the recorder could not have run meanwhile either
+                last_change += now - prev
+                done_at = done_at + (now - prev) if done_at is not None else None
+            prev = now
             if result is not None:
                 cur = read_progress(result)
                 if cur != last:

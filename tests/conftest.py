@@ -185,6 +185,31 @@ _SHARED_FIXTURES = {
 _REALTIME_GROUP = "realtime"
 
 
+def pytest_configure(config):
+    """Before pytest-xdist starts its workers (this runs in the controlling process only), fill
+    numba's cache once (tests/warm_cache.py): otherwise every worker, and the services its runs
+    start, would compile the same kernels at the same time on a cold checkout."""
+    import subprocess
+    import sys
+    import warnings
+
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    from tests.warm_cache import PARTS
+
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.warm_cache", part], cwd=ROOT, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for part in PARTS]
+    for part, p in zip(PARTS, procs):
+        try:
+            _, err = p.communicate(timeout=600)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            err = "timed out after 600 s"
+        if p.returncode != 0:  # the tests still compile what they use: slower, not wrong
+            warnings.warn(f"numba cache warm-up '{part}' failed: {err[-500:]}", stacklevel=1)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:

@@ -50,7 +50,7 @@ from dstr.summary import summary_text
 from recording.mcaplog import read_log
 from study.sampled import run_single
 from study.system import build_system
-from tests.conftest import ROOT, alive, children_of, run_all_at_once, uncompressed
+from tests.conftest import ROOT, alive, children_of, dstr_main, run_all_at_once, uncompressed
 
 # long enough that a busy CPU's stalls (a second, under a parallel suite) are not a lost peer
 PEER_TIMEOUT = 1.5
@@ -99,7 +99,7 @@ def _metadata(md: dict) -> dict:
 
 
 def _report(log) -> dict:
-    p = dstr("report", str(log), "--json")
+    p = dstr_main("report", str(log), "--json")
     assert p.returncode == 0, p.stdout + p.stderr
     assert "Traceback" not in p.stderr, p.stderr
     return json.loads(p.stdout)
@@ -531,7 +531,7 @@ def test_report_shows_rejected_frames_by_reason_and_the_run_counters(injected_ru
         assert s["rejected"].get(k, 0) >= 1, (k, s["rejected"])
     assert s["rejected"] == o.recorder["rejected"]
     assert s["counters"] == o.counters, (s["counters"], o.counters)
-    p = dstr("report", str(log))
+    p = dstr_main("report", str(log))
     assert "rejected frames in the log, by reason: bad_length" in p.stdout, p.stdout
     assert "frames rejected/ignored by the controller:" in p.stdout, p.stdout
     print(f"{kind}: report rejected {s['rejected']}")

@@ -151,7 +151,12 @@ def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transp
     # the plant counted what the in-process run counted; the controller held each lost sample
     assert o.plant["effects"] == ref.counters and min(ref.counters.values()) > 0, (o.plant["effects"], ref.counters)
     assert o.controller["held"] == ref.counters["meas_lost"]
-    assert not o.counters, o.counters  # no frame was refused: the gaps are the injector's, not the bus's
+    # The held samples and the bit-identity say that no retransmission undid a gap of the
+    # injector's. A frame may still be refused as a duplicate: the answer to a retransmission that
+    # a late reply caused (the plant sends again after run.retransmit_s, 50 ms, and a busy machine
+    # can take that long), which changes no number. Nothing else is refused.
+    for side in o.counters.values():
+        assert set(side) <= {"duplicate"}, o.counters
     if not bus:
         return
     assert o.log_complete and not o.log_missing, (o.log_missing, o.messages)

@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -19,6 +20,7 @@ from controller.laws import LAWS
 from controller.realtime import _F_SIZE, CYCLE_OK, LOG_COLUMNS, cycle_workspace, rt_cycle, rt_stamp_header
 from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
+from dstr.processes import loop_cpus
 from recording.mcaplog import read_log
 from study.realtime_summary import realtime_summary
 from study.system import build_system
@@ -62,18 +64,31 @@ def test_realtime_over_inproc_is_refused(seed_cfg):
 
 @pytest.fixture(scope="module", params=("zenoh", "can"))
 def rt_run(request, seed_cfg, tmp_path_factory):
+    """A real-time run, and every thread's CPU list read from /proc while its loop ran
+    (:func:`_watch_threads`)."""
     # the default phase alignment and CPU isolation; a loss window of 3 s (3,000 periods), not
     # the default 200 ms: a parallel suite on 2 CPUs can stall a process that long, and that
-    # would be a lost peer (tests/test_realtime.py -k plant_loss checks the default's detection)
-    cfg = with_overrides(seed_cfg, transport=request.param, mode="realtime", duration=3.0)
+    # would be a lost peer (tests/test_realtime.py -k plant_loss checks the default's detection).
+    # The threads are read about 0.6 s after the loop thread moved onto its CPU: 4 s of loop
+    # leave a stalled host more than 3 s for that.
+    cfg = with_overrides(seed_cfg, transport=request.param, mode="realtime", duration=4.0)
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000))
     log = tmp_path_factory.mktemp("rt") / f"{request.param}.mcap"
-    o = run(cfg, record=True, log=str(log))
-    return request.param, cfg, o
+    threads = {"pids": {}, "seen": {}}
+    loop = loop_cpus(cfg, os.sched_getaffinity(0)) if cfg.run.isolate_cpu and len(os.sched_getaffinity(0)) > 1 else None
+
+    def hook(role, proc):
+        threads["pids"][role] = proc.pid
+        if role == "plant" and loop is not None:
+            threading.Thread(target=_watch_threads, args=(threads["pids"], loop, threads["seen"], request.param, log),
+                             daemon=True).start()
+
+    o = run(cfg, record=True, log=str(log), on_spawn=hook)
+    return request.param, cfg, o, dict(threads, loop=loop)
 
 
 def test_realtime_run_completes_with_timing(rt_run):
-    tr, cfg, o = rt_run
+    tr, cfg, o, _ = rt_run
     assert o.status == "complete", (o.status, o.messages)
     s = realtime_summary(cfg, o.plant, o.controller, compare=False)
     for f in FIELDS:
@@ -155,7 +170,7 @@ def test_isolate_cpu_gives_the_loop_thread_a_cpu_of_its_own(role):
 
 
 def test_realtime_timing_is_in_the_log(rt_run):
-    tr, cfg, o = rt_run
+    tr, cfg, o, _ = rt_run
     L = read_log(o.log)
     assert L.complete
     assert len(L.messages["timing"]) == o.controller["cycles"]
@@ -180,7 +195,6 @@ def test_realtime_cli_json(tmp_path):
 def test_realtime_plant_loss_detected_within_periods(seed_cfg, tmp_path):
     """SIGKILL the plant: the controller notices within timeout_periods periods and outputs u = 0."""
     import signal
-    import threading
 
     cfg = with_overrides(seed_cfg, transport="can", mode="realtime", duration=20.0)
     # 500 periods (0.5 s), not the default 200: a parallel suite can stall the plant for 0.2 s
@@ -265,14 +279,16 @@ def test_deadline_phase_nominal_or_probed(seed_sys, align):
         assert phase_s == pytest.approx(0.3 * h) and probe is None
     else:
         assert 0.3 * h - 1e-9 <= phase_s <= 0.9 * h + 1e-9 and probe.phase_s == phase_s, probe
-        assert probe.hits_per_s <= probe.nominal_hits_per_s, probe
+        # the pick is among the least-hit phases (within NOISE_HITS stalls of the probe) and clear
+        # of the phases hit more, so it may be hit NOISE_HITS times more than a nominal phase that
+        # sits next to a stalled one
+        assert probe.hits_per_s <= probe.nominal_hits_per_s + NOISE_HITS / PROBE_S + 1e-9, probe
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="CPU isolation needs two CPUs")
 def test_launcher_keeps_off_the_loop_cpu_while_supervising(seed_cfg):
     """The launcher wakes every 20 ms; with run.isolate_cpu it stays off the loop's CPU while the
     children run, and gets its own affinity back afterwards (run() is called inside pytest too)."""
-    import threading
 
     from dstr.processes import OffLoopCpu, loop_cpus
 
@@ -354,53 +370,47 @@ def _cpus_allowed(pid: int, tid: int) -> set[int]:
     return out
 
 
+def _watch_threads(pids: dict, loop: set, seen: dict, transport: str, log) -> None:
+    """Once the loop runs (its frames reach the log: every process has opened its transport and
+    set its CPUs before that) and the controller's main thread is on the loop's CPU, read every
+    thread of every process into ``seen`` ({role: {tid: CPUs}}). Zenoh's Rust runtime has
+    threads of its own: over Zenoh, wait for them too. A cold start (numba compiling) takes
+    seconds."""
+    end = time.monotonic() + 30.0
+    need = 3 if transport == "zenoh" else 1
+    first = None  # the log's size once it exists (its header and metadata)
+    while time.monotonic() < end:
+        try:
+            size = log.stat().st_size
+            first = size if first is None else first
+            if (size >= first + 4096 and _cpus_allowed(pids["controller"], pids["controller"]) == loop
+                    and set(pids) >= {"record", "plant"}
+                    and all(len(os.listdir(f"/proc/{pid}/task")) >= need for pid in pids.values())):
+                break
+        except (OSError, StopIteration, KeyError):
+            pass
+        time.sleep(0.1)
+    time.sleep(0.5)
+    for role, pid in pids.items():
+        try:
+            seen[role] = {int(t): _cpus_allowed(pid, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        except (OSError, StopIteration) as exc:
+            seen[role] = repr(exc)
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="CPU isolation needs two CPUs")
-def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(seed_cfg, tmp_path):
-    """During a real-time run over Zenoh (whose Rust runtime has threads of its own), read every
-    thread's CPU list from /proc: the controller's main (loop) thread alone is on the loop's CPU;
-    every other thread of the controller, the plant and the recorder is on the other CPUs."""
-    import threading
-
-    from dstr.processes import loop_cpus
-
-    # the threads are read about 0.6 s after the loop thread moved onto its CPU: 4 s of loop
-    # leave a stalled host more than 3 s for that
-    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=4.0)
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000))  # see rt_run
+def test_live_run_every_thread_but_the_loop_is_off_the_loop_cpu(rt_run):
+    """During the real-time run, from /proc: the controller's main (loop) thread alone is on the
+    loop's CPU; every other thread of the controller, the plant and the recorder (over Zenoh, the
+    Rust runtime's too) is on the other CPUs."""
+    tr, cfg, o, threads = rt_run
+    pids, seen, loop = threads["pids"], threads["seen"], threads["loop"]
     allowed = os.sched_getaffinity(0)
-    loop = loop_cpus(cfg, allowed)
-    pids, seen = {}, {}
-
-    def look():
-        # once every process has opened its transport (zenoh's threads are up: isolation came
-        # before) and the controller's main thread has moved onto the loop's CPU, read every
-        # thread of every process; a cold start (numba compiling) takes seconds
-        end = time.monotonic() + 30.0
-        while time.monotonic() < end:
-            try:
-                if (_cpus_allowed(pids["controller"], pids["controller"]) == loop
-                        and all(len(os.listdir(f"/proc/{pid}/task")) >= 3 for pid in pids.values())):
-                    break
-            except (OSError, StopIteration, KeyError):
-                pass
-            time.sleep(0.1)
-        time.sleep(0.5)
-        for role, pid in pids.items():
-            try:
-                seen[role] = {int(t): _cpus_allowed(pid, int(t)) for t in os.listdir(f"/proc/{pid}/task")}
-            except (OSError, StopIteration) as exc:
-                seen[role] = repr(exc)
-
-    def hook(role, proc):
-        pids[role] = proc.pid
-        if role == "plant":
-            threading.Thread(target=look, daemon=True).start()
-
-    o = run(cfg, record=True, log=str(tmp_path / "iso.mcap"), on_spawn=hook)
     assert o.status == "complete", (o.status, o.messages)
     assert set(seen) == {"record", "controller", "plant"} and all(isinstance(v, dict) for v in seen.values()), seen
     ctrl = seen["controller"]
-    assert len(ctrl) > 2, f"expected the bus's threads too: {ctrl}"
+    if tr == "zenoh":
+        assert len(ctrl) > 2, f"expected the bus's threads too: {ctrl}"
     assert ctrl[pids["controller"]] == loop, f"the loop thread is not on its CPU: {ctrl}"
     for role, tasks in seen.items():
         for tid, cpus in tasks.items():

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from dstr.config import MAX_SAMPLES, ConfigError, load_config, with_overrides
-from tests.conftest import UNCOMPRESSED_TOML, FeederBus
+from tests.conftest import UNCOMPRESSED_TOML, FeederBus, dstr_main
 
 #: Bytes of log per lockstep sample (measurement, actuation, telemetry; measured: ~650).
 LOG_BYTES_PER_SAMPLE = 650
@@ -110,8 +110,7 @@ def test_run_until_stopped_ends_on_sigterm(tmp_path, transport, to_group):
     assert k0 == 0 and k1 >= out["steps"] - 2, out  # shorter than the default window: every sample
     assert out["theta_final"] is not None and out["tail_rms_e1"] is not None, out
     assert "Metrics over the retained window" in err
-    r = subprocess.run([sys.executable, "-m", "dstr", "replay", str(log), "--json"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=120)
+    r = dstr_main("replay", str(log), "--json")
     assert r.returncode == 0, r.stdout + r.stderr[-2000:]
     rep = json.loads(r.stdout)
     assert rep["ok"] and rep["samples"] >= out["steps"] and rep["expected_samples"] is None, rep
