@@ -241,10 +241,13 @@ def _run_lanes(lo, hi, C, ST, PC, X, LINE, M, ck, cp, RTAB, RIDX, NN, H, P, GINV
     """Lanes lo..hi-1 of a batch, each its rows through the shared lane function (one call
     level: every level numba compiles re-optimises its callees, seconds per level)."""
     dummy = np.zeros((1, _NREC))
+    # a run-time False, not the constant: numba would compile the lane function a second time
+    # for a literal argument (seconds of a cold start)
+    no_rec = dummy.shape[0] == 0
     for i in range(lo, hi):
         jj, use, qq, tab = _lane_rows(i, REFIDX, RIDX)
         s, d = _run_lane(C[i], ST[i], PC[i], X[i], LINE[i], M[i], ck, cp, RTAB[qq], tab, NN[i], H[i], P,
-                         GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, False)
+                         GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], dummy, no_rec)
         STEPS[i] = s
         DIV[i] = d
 
@@ -254,11 +257,12 @@ def _run_lanes_fx(lo, hi, C, ST, APC, TABLES, TIDX, Z, RING, APS, EV, TMP, MLO, 
                   tn, ck, cp, RTAB, RIDX, NN, H, P, GINV, ABSB, TS, xb, thb, EREF, REFIDX, ACC, FIN, CNT, STEPS, DIV):
     """:func:`_run_lanes` for lanes with effects."""
     dummy = np.zeros((1, _NREC))
+    no_rec = dummy.shape[0] == 0  # see _run_lanes
     for i in range(lo, hi):
         jj, use, qq, tab = _lane_rows(i, REFIDX, RIDX)
         s, d = _run_lane_fx(C[i], ST[i], APC[i], TABLES[TIDX[i]], Z[i], RING[i], APS[i], EV[i], TMP[i], MLO[i],
                             MHI[i], EC[i], KEYS[i], GST[i], tj, tml, tal, tn, ck, cp, RTAB[qq], tab, NN[i], H[i], P,
-                            GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, False)
+                            GINV[i], ABSB, TS, xb, thb, EREF[jj], use, ACC[i], FIN[i], CNT[i], dummy, no_rec)
         STEPS[i] = s
         DIV[i] = d
 

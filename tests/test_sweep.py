@@ -9,9 +9,6 @@ figures measured with it (quoted beside each assertion).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +16,7 @@ import pytest
 
 from dstr.cli import main
 from dstr.config import load_config
+from tests.conftest import dstr_main
 from study.sampled import Lane, run_batch
 from study.sweep import (
     boundary_h,
@@ -165,10 +163,8 @@ def test_sweep_config_file_loads():
 
 def test_cli_sweep_writes_files_and_json(tmp_path):
     out = tmp_path / "sw"
-    cmd = [sys.executable, "-m", "dstr", "sweep", "--h", "0.002,0.01,0.5", "--tau", "0,0.3",
-           "--duration", "20", "--out", str(out), "--json", "-"]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    p = dstr_main("sweep", "--h", "0.002,0.01,0.5", "--tau", "0,0.3", "--duration", "20", "--out", out,
+                  "--json", "-")
     assert p.returncode == 0, p.stderr
     d = json.loads(p.stdout)  # stdout is exactly one JSON object; the table went to stderr
     assert "tail_rms_e1" in p.stderr and "\r" not in p.stderr  # no progress bar off a terminal

@@ -16,21 +16,18 @@ __all__ = ["PARTS", "warm"]
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see dstr/cli.py
 
-#: "services": every kernel of the plant's and the controller's services, in both run modes;
-#: "studies": the in-process runner (single and batch, with and without effects), the
-#: continuous loop and the metrics.
+#: "services": every kernel of the plant's and the controller's services, in both run modes, and
+#: the in-process runner's single lane with effects; "studies": the rest of the in-process runner
+#: (single and batch, with and without effects), the continuous loop and the metrics.
 PARTS = ("services", "studies")
 
 
-def _studies() -> None:
+def _seed_and_effects():
+    """The seed system, and the same with every effect on."""
     import dataclasses
-
-    import numpy as np
 
     from dstr.config import load_config
     from plant_sim.effects import Effects, Loss
-    from study.continuous import simulate_continuous
-    from study.sampled import Lane, run_batch, run_single
     from study.system import build_system
 
     sys_ = build_system(load_config("default"))
@@ -38,24 +35,34 @@ def _studies() -> None:
                  act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_good=0.0, loss_bad=0.7),
                  noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-3.0,
                  u_max=3.0, d0=0.1, d1=0.3, w_d=2.5, phase=0.4, wa=15.0, za=0.6)
-    with_fx = dataclasses.replace(sys_, effects=fx)
-    ref = simulate_continuous(sys_, duration=0.05, dt=0.001)
-    run_single(sys_, duration=0.05, eref=np.ascontiguousarray(ref.e))
-    run_single(with_fx, duration=0.05)
-    run_batch(sys_, [Lane(0.001), Lane(0.002, 0.001)], duration=0.05)
-    run_batch(with_fx, [Lane(0.001), Lane(0.001, effects=dataclasses.replace(fx, seed=8))], duration=0.05)
+    return sys_, dataclasses.replace(sys_, effects=fx)
 
 
 def warm(part: str) -> None:
     """Compile (or load from the cache) the kernels of ``part`` (one of :data:`PARTS`)."""
+    import dataclasses
+
+    import numpy as np
+
+    from study.sampled import Lane, run_batch, run_single
+
+    if part not in PARTS:
+        raise ValueError(f"unknown part {part!r}: expected one of {PARTS}")
+    sys_, with_fx = _seed_and_effects()
     if part == "services":
         from dstr.processes import warm_kernels
 
         warm_kernels()
-    elif part == "studies":
-        _studies()
-    else:
-        raise ValueError(f"unknown part {part!r}: expected one of {PARTS}")
+        # the single effects lane too, so that the two parts take about as long
+        run_single(with_fx, duration=0.05)
+        return
+    from study.continuous import simulate_continuous
+
+    ref = simulate_continuous(sys_, duration=0.05, dt=0.001)
+    run_single(sys_, duration=0.05, eref=np.ascontiguousarray(ref.e))
+    run_batch(sys_, [Lane(0.001), Lane(0.002, 0.001)], duration=0.05)
+    fx = with_fx.effects
+    run_batch(with_fx, [Lane(0.001), Lane(0.001, effects=dataclasses.replace(fx, seed=8))], duration=0.05)
 
 
 if __name__ == "__main__":
