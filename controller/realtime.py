@@ -21,7 +21,7 @@ Loop hygiene: the garbage collector is frozen and disabled for the loop,
 every buffer is allocated by :meth:`RealtimeController.__init__`, counters
 are floats (CPython floats come from a free list; ints above 256 do not),
 and frame decoding, the kernel and frame encoding run in one numba function
-(:func:`rt_cycle`) writing into preallocated views. The only Python objects
+(:func:`rt_cycle_at`) writing into preallocated views. The only Python objects
 created per cycle are floats; what the transport allocates is the
 transport's (``bench/alloc.py`` measures both).
 """
@@ -45,7 +45,7 @@ from controller.clock import PhaseChoice, choose_phase, grid_start, spin_until
 from controller.command import Command, command_value
 from controller.kernel import NCOEF, DirectSTR, kernel_step
 
-__all__ = ["RealtimeController", "RealtimeResult", "rt_cycle", "rt_cycle_at", "address_of", "rt_stamp_header",
+__all__ = ["RealtimeController", "RealtimeResult", "rt_cycle_at", "address_of", "rt_stamp_header",
            "spin_until", "FrozenGC", "LOG_COLUMNS", "cycle_workspace"]
 
 # The wire layout's one definition (kinds, version, sizes, word offsets), as compile-time constants.
@@ -55,7 +55,7 @@ _KIND_ACT = L.KIND_ACT
 _KIND_TELE = L.KIND_TELE
 _MS, _AS, _TS = L.MEAS_SIZE, L.ACT_SIZE, L.TELE_SIZE
 
-# rt_cycle status codes
+# rt_cycle_at status codes
 CYCLE_OK = 0
 CYCLE_NO_DATA = 1
 CYCLE_BAD_FRAME = 2
@@ -83,7 +83,7 @@ _WS_CK = _WS_THB + 1
 _WS_CP = _WS_CK + 1
 def cycle_workspace(coef: np.ndarray, h: float, tag: int, theta_bound: float, kind: int,
                     params: np.ndarray) -> np.ndarray:
-    """The workspace :func:`rt_cycle` reads: the kernel's coefficients, zeroed loop memory, h (s),
+    """The workspace :func:`rt_cycle_at` reads: the kernel's coefficients, zeroed loop memory, h (s),
     the run tag, limits.theta_bound, the command's kind and parameters (the layout above)."""
     ws = np.zeros(_WS_CP + params.size)
     ws[_WS_COEF:_WS_COEF + NCOEF] = coef
@@ -95,11 +95,6 @@ def cycle_workspace(coef: np.ndarray, h: float, tag: int, theta_bound: float, ki
     return ws
 
 
-# Frame area (uint8): measurement, actuation, telemetry, back to back.
-_F_MEAS = 0
-_F_ACT = _F_MEAS + _MS
-_F_TELE = _F_ACT + _AS
-_F_SIZE = _F_TELE + _TS
 # Columns of the cycle log (LOG_COLUMNS)
 _LOG_N = 15
 
@@ -182,7 +177,7 @@ def address_of(buf) -> int:
 @njit(cache=True, nogil=True)
 def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_rows, m_len, kf, wall_s, late_s,
                 prev_row, prev_step_s, prev_cycle_s):
-    """:func:`rt_cycle` on buffers given by address.
+    """One real-time cycle (:func:`_rt_cycle`) on buffers given by address.
 
     Calling a numba function with array arguments allocates a small
     MemInfo per array for arrays numba did not allocate; with addresses
@@ -199,14 +194,6 @@ def rt_cycle_at(ws_addr, ws_n, st_addr, m_addr, a_addr, t_addr, log_addr, log_ro
 
 
 @njit(cache=True, nogil=True)
-def rt_cycle(ws, st, frames, m_len, LOG, kf, wall_s, late_s, prev_row=-1.0, prev_step_s=0.0, prev_cycle_s=0.0):
-    """One cycle on a contiguous frame area ``frames`` = measurement, actuation, telemetry (``_F_SIZE`` bytes)."""
-    return _rt_cycle(ws, st, frames[_F_MEAS:_F_MEAS + _MS], frames[_F_ACT:_F_ACT + _AS],
-                     frames[_F_TELE:_F_TELE + _TS], m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s,
-                     prev_cycle_s)
-
-
-@njit(cache=True, nogil=True)
 def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row, prev_step_s, prev_cycle_s):
     """Decode the newest measurement, step the kernel, encode the actuation and the telemetry.
 
@@ -218,8 +205,8 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
         h (s), run tag, theta bound, command kind and parameters.
     st : (5,) ndarray
         Kernel state, advanced in place.
-    frames : (160,) uint8 ndarray
-        Measurement in, actuation and telemetry out.
+    m_u8, a_u8, t_u8 : uint8 ndarrays
+        Measurement in, actuation and telemetry out (48, 48 and 64 bytes).
     m_len : int
         Length of the newest measurement frame (0: none yet).
     LOG : (n, 15) ndarray

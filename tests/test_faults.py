@@ -620,8 +620,8 @@ def test_lockstep_divergence_matches_the_sampled_runner(seed_cfg, tmp_path, limi
 
 
 def test_sweep_marks_diverged_rows(tmp_path):
-    p = dstr("sweep", "--h", "0.01,0.2", "--tau", "0,0.5", "--duration", "20", "--no-plots", "--no-boundaries",
-             "--out", str(tmp_path), "--json", "-")
+    p = dstr_main("sweep", "--h", "0.01,0.2", "--tau", "0,0.5", "--duration", "20", "--no-plots", "--no-boundaries",
+                  "--out", str(tmp_path), "--json", "-")
     assert p.returncode == 0, p.stderr
     assert "Traceback" not in p.stderr
     rows = {(r["h"], r["tau"]): r for r in json.loads(p.stdout)["runs"]}

@@ -17,7 +17,7 @@ import pytest
 from controller.clock import NOISE_HITS, PROBE_S
 from controller.kernel import kernel_step
 from controller.laws import LAWS
-from controller.realtime import _F_SIZE, CYCLE_OK, LOG_COLUMNS, cycle_workspace, rt_cycle, rt_stamp_header
+from controller.realtime import CYCLE_OK, LOG_COLUMNS, address_of, cycle_workspace, rt_cycle_at, rt_stamp_header
 from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
 from dstr.processes import loop_cpus
@@ -32,16 +32,17 @@ FIELDS = ("overruns", "wake_late_p50_s", "wake_late_p99_s", "wake_late_max_s", "
 
 @pytest.mark.parametrize("law", LAWS)
 def test_rt_cycle_is_the_kernel_bit_for_bit(seed_cfg, law):
-    """The real-time cycle decodes, steps the same law, encodes: u and gains equal kernel_step's,
-    under every adaptive law."""
+    """The real-time cycle (the loop's entry, on buffers by address) decodes, steps the same law,
+    encodes: u and gains equal kernel_step's, under every adaptive law."""
     sys_ = build_system(seed_cfg, law=law)
     k1 = sys_.controller()
     k2 = sys_.controller()
     ck, cp = sys_.command.compile()
     ws = cycle_workspace(k1.coef, k1.h, 77, 1e6, ck, cp)
-    fr = np.zeros(_F_SIZE, dtype=np.uint8)
-    m = fr[:48]
+    m, a, t = np.zeros(48, dtype=np.uint8), np.zeros(48, dtype=np.uint8), np.zeros(64, dtype=np.uint8)
     LOG = np.full((500, len(LOG_COLUMNS)), np.nan)
+    addrs = (address_of(ws), ws.size, address_of(k1.state), address_of(m), address_of(a), address_of(t),
+             address_of(LOG), LOG.shape[0])
     rng = np.random.default_rng(1)
     from controller.command import command_value
 
@@ -49,12 +50,12 @@ def test_rt_cycle_is_the_kernel_bit_for_bit(seed_cfg, law):
         x1, x2 = rng.normal(size=2)
         rt_stamp_header(m, m.view(np.uint16), m.view(np.uint32), m.view(np.int64), 1, 77, np.uint32(k), 0)
         m.view(np.float64)[2:5] = (k * k1.h, x1, x2)
-        code = rt_cycle(ws, k1.state, fr, 48, LOG, float(k), 1.0, 0.0)
+        code = rt_cycle_at(*addrs, 48, float(k), 1.0, 0.0, -1.0, 0.0, 0.0)
         assert code == CYCLE_OK
         u = kernel_step(k2.coef, k2.state, x1, x2, command_value(ck, cp, k * k1.h))
-        assert fr[48:96].view(np.float64)[3] == u, k
+        assert a.view(np.float64)[3] == u, k
         assert np.array_equal(k1.state, k2.state), k
-        assert fr[48] == 2 and fr[96] == 3  # actuation and telemetry tags
+        assert a[0] == 2 and t[0] == 3  # actuation and telemetry tags
 
 
 def test_realtime_over_inproc_is_refused(seed_cfg):
