@@ -143,7 +143,7 @@ def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transp
     log = tmp_path / "fx.mcap"
     bus = transport != "inproc"
     o = run(cfg, record=bus, log=str(log) if bus else None)
-    assert o.status == "complete", (o.status, o.messages)
+    assert o.status == "complete", f"{o.status}: {o.messages}"  # a string: pytest prints it whole
     assert o.steps == ref.metrics.steps == 2001
     for name, a, b in (("x", o.x, ref.x), ("u", o.u, ref.u), ("theta", o.theta, ref.theta), ("xm", o.xm, ref.xm),
                        ("r", o.r, ref.col("r"))):

@@ -130,7 +130,7 @@ def test_realtime_run_until_stopped(tmp_path):
     _wait_for_actuations(p, log, 150)
     rc, out, err = _stop(p, to_group=False)
     assert "Traceback" not in err, err
-    assert rc in (0, 3), (rc, out.get("status"), err[-3000:])
+    assert rc in (0, 3), f"exit {rc}, {out.get('status')}:\n{err[-3000:]}"  # a string: pytest prints it whole
     assert out["status"] == "stopped", (out["status"], err[-3000:])
     assert out["log_complete"] in (True, False) and (rc == 0) == out["log_complete"], out
     assert out["cycles"] > 100 and out["metrics_window"] is not None, out
