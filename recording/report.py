@@ -11,7 +11,8 @@ from recording.mcaplog import LogArrays, LogData, log_arrays
 from study.metrics import closed_loop_metrics
 from study.system import build_system
 
-__all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "END_STATUS_NAMES"]
+__all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
+           "PLOT_COLUMNS", "END_STATUS_NAMES"]
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -193,6 +194,57 @@ def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
     np.savetxt(path, cols, delimiter=",", header=CSV_HEADER, comments="", fmt="%.17g")
 
 
+#: Columns a time-series plot of the report draws at most: above this many samples per series,
+#: each column shows the minimum and the maximum of its samples (:func:`envelope`), which is what
+#: the plot's ~900 pixel columns can show of them at all.
+PLOT_COLUMNS = 1000
+
+
+def envelope(t: np.ndarray, y: np.ndarray, columns: int = PLOT_COLUMNS) -> tuple[np.ndarray, np.ndarray]:
+    """A long series cut into ``columns`` equal runs of samples, each kept as its minimum and its
+    maximum, in the order they occur: a line through these points covers every value the series
+    takes in each column, so no peak is lost on the screen, in 2 ``columns`` points.
+
+    Parameters
+    ----------
+    t : (n,) ndarray
+        Sample times (s), increasing.
+    y : (n,) ndarray
+        Values; NaN (no sample) is skipped, and a column of NaN only stays NaN (a gap).
+    columns : int
+        Number of columns (>= 1).
+
+    Returns
+    -------
+    (t, y) : ndarrays
+        The series itself when ``n <= 2 columns``; else 2 ``columns`` times and values.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = len(t)
+    if n <= 2 * columns:
+        return t, y
+    edges = np.linspace(0, n, columns + 1).astype(np.int64)
+    nan = np.isnan(y)
+    lo_v = np.where(nan, np.inf, y)
+    hi_v = np.where(nan, -np.inf, y)
+    i_lo = _arg_reduceat(lo_v, edges, np.minimum.reduceat(lo_v, edges[:-1]))
+    i_hi = _arg_reduceat(hi_v, edges, np.maximum.reduceat(hi_v, edges[:-1]))
+    first = i_lo <= i_hi
+    idx = np.stack([np.where(first, i_lo, i_hi), np.where(first, i_hi, i_lo)], axis=1).reshape(-1)
+    return t[idx], y[idx]
+
+
+def _arg_reduceat(v: np.ndarray, edges: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Index of the first element of each run ``edges[i]:edges[i+1]`` of ``v`` that equals
+    ``target[i]`` (its reduced value)."""
+    run = np.repeat(np.arange(len(edges) - 1), np.diff(edges))
+    hit = np.flatnonzero(v == target[run])
+    first = np.full(len(edges) - 1, -1, dtype=np.int64)
+    first[run[hit[::-1]]] = hit[::-1]  # the last write wins: the first hit of each run
+    return np.where(first >= 0, first, edges[:-1])
+
+
 def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
                 config_name: str | None = None) -> list[str]:
     """PNG plots: states, tracking error, gains with theta*, V, latency histogram.
@@ -215,6 +267,13 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
     files = []
     suffix = (f"\nrun: {config_name}, h = {g(sys_.h * 1e3)} ms, tau = {g(sys_.tau * 1e3)} ms"
               if config_name else "")  # a title's second line
+    drawn = suffix  # the time series' titles: a long run also says how it is drawn (the CSV has every sample)
+    if a.n > 2 * PLOT_COLUMNS:
+        drawn += (f"\n{a.n:,} samples drawn as the min and max of each of {PLOT_COLUMNS:,} runs of "
+                  f"{a.n / PLOT_COLUMNS:.3g} samples")
+
+    def curve(ax, y, *args, **kw):
+        return ax.plot(*envelope(t, y), *args, **kw)
 
     def fig_ax(*shape, size, **kw):
         return plt.subplots(*shape, figsize=size, layout="constrained", **kw)
@@ -227,23 +286,23 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
 
     fig, ax = fig_ax(2, 1, size=(8, 5.2), sharex=True)
     for i in range(2):
-        ax[i].plot(t, a.x[:, i], label=f"plant x{i + 1}")
-        ax[i].plot(t, a.xm[:, i], "--", label=f"reference model xm{i + 1}")
+        curve(ax[i], a.x[:, i], label=f"plant x{i + 1}")
+        curve(ax[i], a.xm[:, i], "--", label=f"reference model xm{i + 1}")
         ax[i].set_ylabel(f"x{i + 1}, xm{i + 1}")
         ax[i].legend(loc="upper right", fontsize=8)
         ax[i].grid(True)
     ax[1].set_xlabel("t [s]")
-    fig.suptitle("Plant states x and reference-model states xm" + suffix, fontsize=10)
+    fig.suptitle("Plant states x and reference-model states xm" + drawn, fontsize=10)
     save(fig, "states.png")
 
     fig, ax = fig_ax(size=(8, 3.6))
     e = a.x - a.xm
-    ax.plot(t, e[:, 0], label="e1 = x1 - xm1")
-    ax.plot(t, e[:, 1], label="e2 = x2 - xm2")
+    curve(ax, e[:, 0], label="e1 = x1 - xm1")
+    curve(ax, e[:, 1], label="e2 = x2 - xm2")
     ax.axhline(0.0, color="0.3", lw=0.6)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("tracking error e1, e2")
-    ax.set_title("Tracking error e = x - xm" + suffix, fontsize=10)
+    ax.set_title("Tracking error e = x - xm" + drawn, fontsize=10)
     ax.grid(True)
     ax.legend(loc="upper right", fontsize=8)
     save(fig, "tracking_error.png")
@@ -253,23 +312,23 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
     stars = (r"$\theta_1^*$", r"$\theta_2^*$", r"$\theta_r^*$")
     handles = []
     for i in range(3):
-        (ln,) = ax.plot(t, a.theta[:, i], label=names[i])
+        (ln,) = curve(ax, a.theta[:, i], label=names[i])
         ts = float(sys_.theta_star[i])
         ax.axhline(ts, color=ln.get_color(), ls=":", lw=1.3)
         handles += [ln, Line2D([], [], color=ln.get_color(), ls=":", lw=1.3, label=f"{stars[i]} = {ts:.4g}")]
     ax.set_xlabel("t [s]")
     ax.set_ylabel(r"gain $\theta$")
-    ax.set_title("Adaptive gains (solid) and ideal gains theta* (dotted)" + suffix, fontsize=10)
+    ax.set_title("Adaptive gains (solid) and ideal gains theta* (dotted)" + drawn, fontsize=10)
     ax.grid(True)
     fig.legend(handles=handles, loc="outside right center", fontsize=9)
     save(fig, "gains.png")
 
     fig, ax = fig_ax(size=(8, 3.6))
-    ax.plot(t, V)
+    curve(ax, V)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("V")
     ax.set_title(r"Lyapunov function $V = e^T P e + |b|\,\tilde\theta{}^T \Gamma^{-1} \tilde\theta$,"
-                 r" $\tilde\theta = \hat\theta - \theta^*$" + suffix, fontsize=10)
+                 r" $\tilde\theta = \hat\theta - \theta^*$" + drawn, fontsize=10)
     ax.grid(True)
     save(fig, "lyapunov.png")
 

@@ -96,3 +96,59 @@ def test_report_plots_are_written(seed_sys, tmp_path):
     files = write_report_plots(tmp_path, seed_sys, a, np.exp(-t), None, config_name="run-1")
     assert [f.rsplit("/", 1)[-1] for f in files] == ["states.png", "tracking_error.png", "gains.png",
                                                      "lyapunov.png", "latency.png"]
+
+
+def test_envelope_keeps_every_columns_min_and_max_in_time_order():
+    from recording.report import envelope
+
+    rng = np.random.default_rng(3)
+    n, cols = 123_457, 100
+    t = np.arange(n) * 1e-3
+    y = rng.normal(size=n)
+    y[4321], y[99_000] = 40.0, -35.0  # single-sample peaks
+    y[50_000:52_000] = np.nan  # no samples: a gap
+    te, ye = envelope(t, y, cols)
+    assert te.shape == ye.shape == (2 * cols,) and np.all(np.diff(te) >= 0)
+    edges = np.linspace(0, n, cols + 1).astype(int)
+    for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        got = ye[2 * k:2 * k + 2]
+        if np.all(np.isnan(y[a:b])):
+            assert np.all(np.isnan(got)), k
+        else:
+            assert sorted(got) == [np.nanmin(y[a:b]), np.nanmax(y[a:b])], k
+            assert set(te[2 * k:2 * k + 2]) <= set(t[a:b]), k  # at the samples' own times
+    assert np.nanmax(ye) == 40.0 and np.nanmin(ye) == -35.0
+    short = np.arange(2 * cols, dtype=float)
+    assert envelope(short, short, cols)[1] is not None and np.array_equal(envelope(short, short, cols)[1], short)
+
+
+def test_report_plots_of_a_long_run_draw_envelopes_and_say_so(seed_sys, tmp_path, monkeypatch):
+    """100 s at 1 kHz: each time series is drawn in 2 x PLOT_COLUMNS points that keep its peaks,
+    and the title says how many samples each point stands for."""
+    import matplotlib.pyplot as plt
+
+    from recording import report
+
+    n = 100_001
+    t = np.arange(n) * seed_sys.h
+    x = np.c_[np.sin(0.01 * t), np.cos(0.01 * t)]
+    x[12_345, 0] = 9.0
+    meas = [{"send_ns": 0}] * n
+    act = [{"send_ns": 300_000, "meas_recv_ns": 150_000}] * n
+    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)), meas, act, [], np.zeros(n))
+    drawn = []
+    real_savefig = plt.Figure.savefig
+
+    def keep(fig, *args, **kw):
+        drawn.append([(ln.get_xdata(), ln.get_ydata(), ax.get_title() or fig.get_suptitle())
+                      for ax in fig.axes for ln in ax.get_lines() if len(ln.get_xdata()) > 2])
+        return real_savefig(fig, *args, **kw)
+
+    monkeypatch.setattr(plt.Figure, "savefig", keep)
+    report.write_plots(tmp_path, seed_sys, a, np.exp(-t), None, config_name="hour")
+    states, err, gains, lyap = drawn[:4]
+    for fig_lines in (states, err, gains, lyap):
+        for xd, yd, title in fig_lines:
+            assert len(xd) == 2 * report.PLOT_COLUMNS, len(xd)
+            assert f"{n:,} samples drawn as the min and max of each of {report.PLOT_COLUMNS:,} runs" in title, title
+    assert max(yd.max() for _, yd, _ in states) == 9.0  # the one-sample peak is on the plot
