@@ -268,6 +268,35 @@ def test_a_recorder_that_stalls_or_does_not_close_is_killed_and_the_run_says_why
                     "was at recorder.py:6 in drain <- recorder.py:8 in <module>"), last
 
 
+def test_a_pause_of_the_launcher_itself_is_not_a_recorder_stall(tmp_path, monkeypatch):
+    """A host that stalls stalls the recorder and the launcher alike: time in which the launcher's
+    own polling did not run (more than LAUNCHER_GAP_S between two polls) does not count towards the
+    recorder's stall. Here the launcher's clock jumps 2 s between every two polls, far beyond
+    stall_s = 0.5 s, and a recorder that ignores the SIGINT, writes nothing and exits after 1.5 s
+    is waited for, not killed."""
+    from dstr import launcher
+
+    script = tmp_path / "recorder.py"
+    script.write_text("import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                      "print('up', flush=True)\ntime.sleep(1.5)\n")
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    real, jumps = time.monotonic, [0.0]
+
+    def paused_between_polls() -> float:
+        jumps[0] += 2.0
+        return real() + jumps[0]
+
+    try:
+        assert p.stdout.readline() == "up\n"
+        monkeypatch.setattr(launcher.time, "monotonic", paused_between_polls)
+        code = launcher._finalise_recorder(p, tmp_path / "record.npz", stall_s=0.5)
+    finally:
+        monkeypatch.undo()
+        p.kill()
+        p.wait()
+    assert code == 0 and jumps[0] > 10 * 0.5, (code, jumps)
+
+
 # --- bad frames injected into running lockstep runs ------------------------------------------
 
 def _raw_meas(tag, seq, t, x1, x2, u=0.0, version=codec.VERSION, kind=1) -> bytes:
