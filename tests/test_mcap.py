@@ -328,3 +328,20 @@ def test_a_recorder_that_fell_behind_still_logs_every_sample(seed_cfg, tmp_path,
     assert o.log_complete is (not o.log_missing), (o.log_complete, o.log_missing)
     if transport == "can":
         assert o.log_complete is True
+
+
+def test_the_report_scale_bench_writes_a_log_that_the_report_takes_whole(tmp_path):
+    """bench/report_scale.py's synthetic log is a dstr log as a run writes one: the report reads
+    every sample, misses none, and sees the END of a complete run."""
+    import json
+
+    from bench.report_scale import write_synthetic_log
+
+    log = tmp_path / "synthetic.mcap"
+    n = write_synthetic_log(log, 0.05, 0.001, "zstd")  # 3 s at 1 kHz
+    p = dstr("report", log, "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert n == 3001 and s["samples"] == n and s["expected_samples"] == n, s
+    assert not any(s["missing"].values()) and not any(s["duplicates"].values()), s
+    assert s["end_status_name"] == "complete" and s["messages"]["meas"] == n, s
