@@ -789,6 +789,7 @@ def test_can_udp_multicast_frames_never_reach_a_nic():
     assert after - before < n // 3  # ... and not sent out (slack for unrelated traffic)
 
 
+@pytest.mark.socketcan
 def test_socketcan_vcan0():
     s = CanSettings(interface="socketcan", channel="vcan0")
     run = _run_id()

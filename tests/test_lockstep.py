@@ -103,6 +103,7 @@ def test_shipped_transport_configs_give_the_same_numbers(tmp_path):
             assert np.array_equal(o.x, ref.x) and np.array_equal(o.theta, ref.theta), name
 
 
+@pytest.mark.socketcan
 def test_socketcan_config_runs_where_vcan0_exists():
     import socket
 
