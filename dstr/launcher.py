@@ -548,10 +548,11 @@ def _finalise_recorder(rec: Child | subprocess.Popen, result: Path | None = None
         prev = start
         while rec.poll() is None:
             now = time.monotonic()
-            if now - prev > LAUNCHER_GAP_S:  # the recorder could not have run meanwhile either
-                last_change += now - prev
-                done_at = done_at + (now - prev) if done_at is not None else None
-            prev = now
+            gap, prev = now - prev, now
+            if gap > LAUNCHER_GAP_S:  # the recorder could not have run meanwhile either
+                last_change += gap
+                if done_at is not None:
+                    done_at += gap
             if result is not None:
                 cur = read_progress(result)
                 if cur != last:

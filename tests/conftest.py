@@ -12,9 +12,17 @@ from pathlib import Path
 import pytest
 
 from dstr.config import load_config
+from plant_sim.effects import Effects, Loss
 from study.system import build_system
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+#: Every effect at once, on the seed plant (tests/test_effects.py checks each against solve_ivp).
+ALL_EFFECTS = Effects(seed=7, jitter_max=0.015, meas_loss=Loss(p=0.05),
+                      act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_good=0.0, loss_bad=0.7),
+                      noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-3.0,
+                      u_max=3.0, d0=0.1, d1=0.3, w_d=2.5, phase=0.4, wa=15.0, za=0.6)
 
 
 #: A config file's ``[log]`` for logs whose bytes a test reads as they grow (a size that stands

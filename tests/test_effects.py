@@ -20,17 +20,13 @@ from plant_sim.augmented import _gamma, augment, build_augmented
 from plant_sim.effects import Effects, Loss, Trace, realise
 from plant_sim.trace_file import read_trace, write_trace
 from study.sampled import REC_COLUMNS, Lane, run_batch, run_single
-from tests.conftest import ROOT, dstr_main
+from tests.conftest import ALL_EFFECTS, ROOT, dstr_main
 
 pytestmark = pytest.mark.xdist_group("effects")  # one worker compiles the effects lanes
 
 COL = {c: i for i, c in enumerate(REC_COLUMNS)}
 
-#: every effect at once, on the seed plant
-ALL = Effects(seed=7, jitter_max=0.015, meas_loss=Loss(p=0.05),
-              act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_good=0.0, loss_bad=0.7),
-              noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-3.0, u_max=3.0,
-              d0=0.1, d1=0.3, w_d=2.5, phase=0.4, wa=15.0, za=0.6)
+ALL = ALL_EFFECTS  # every effect at once, on the seed plant
 
 
 def _with(sys, fx=None, trace=None):

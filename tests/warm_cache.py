@@ -27,15 +27,11 @@ def _seed_and_effects():
     import dataclasses
 
     from dstr.config import load_config
-    from plant_sim.effects import Effects, Loss
     from study.system import build_system
+    from tests.conftest import ALL_EFFECTS
 
     sys_ = build_system(load_config("default"))
-    fx = Effects(seed=7, jitter_max=0.015, meas_loss=Loss(p=0.05),
-                 act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_good=0.0, loss_bad=0.7),
-                 noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-3.0,
-                 u_max=3.0, d0=0.1, d1=0.3, w_d=2.5, phase=0.4, wa=15.0, za=0.6)
-    return sys_, dataclasses.replace(sys_, effects=fx)
+    return sys_, dataclasses.replace(sys_, effects=ALL_EFFECTS)
 
 
 def warm(part: str) -> None:
