@@ -121,9 +121,11 @@ def test_realtime_run_until_stopped(tmp_path):
     """Real time over Zenoh until the log holds 150 cycles' actuations, then SIGTERM: stopped, its
     log's completeness reported, no traceback (exit 3 is allowed: on a loaded host the recorder may
     miss frames, and says so)."""
-    # a loss window of 3 s: a host under load may stall the loop for a while; this test is
-    # about how a run ends, not about deadlines
-    p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", toml="[run]\ntimeout_periods = 3000\n")
+    # a loss window of 20 s: this test is about how a run ends, not about deadlines or loss
+    # detection (test_realtime.py has those). This VM's hypervisor stalls its vCPUs now and then;
+    # both processes then wake to a clock seconds ahead, and a 3 s window once took such a stall
+    # for a lost controller (peer_lost, exit 1)
+    p, log = _start(tmp_path, "--mode", "realtime", "--transport", "zenoh", toml="[run]\ntimeout_periods = 20000\n")
     _wait_for_log(p, log, 300 * LOG_BYTES_PER_SAMPLE)
     # the plant's measurements come first (it starts before the controller's loop): stop once the
     # log holds the actuations of 150 cycles, however late a loaded host started the loop

@@ -16,8 +16,8 @@ __all__ = ["PARTS", "warm"]
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see dstr/cli.py
 
-#: "services": every kernel of the plant's and the controller's services, in both run modes, and
-#: the in-process runner's single lane with effects; "studies": the rest of the in-process runner
+#: "services": every kernel of the plant's and the controller's services, in both run modes, with
+#: and without effects, and the in-process runner's single lane with effects; "studies": the rest of the in-process runner
 #: (single and batch, with and without effects), the continuous loop and the metrics.
 PARTS = ("services", "studies")
 
@@ -46,9 +46,22 @@ def warm(part: str) -> None:
         raise ValueError(f"unknown part {part!r}: expected one of {PARTS}")
     sys_, with_fx = _seed_and_effects()
     if part == "services":
-        from dstr.processes import warm_kernels
+        from bench.lockstep import with_effects
+        from controller.clock import monotonic_s
+        from dstr.config import load_config, with_overrides
+        from dstr.processes import _NoBus, make_plant_service, warm_kernels
+        from plant_sim.effects import realise
 
         warm_kernels()
+        monotonic_s()
+        # the plant's effect functions, which the shipped default config does not use: every run
+        # with effects would otherwise compile them in the worker, or in the service, that first needs them
+        fx_cfg = with_effects(load_config("default"))
+        # real time runs on the real network: the sensor, actuator and plant effects only
+        rt_cfg = dataclasses.replace(fx_cfg, network=type(fx_cfg.network)())
+        for cfg in (fx_cfg, with_overrides(rt_cfg, mode="realtime")):
+            make_plant_service(cfg, _NoBus(), "20000101T000000Z-00000000").warm_up()
+        realise(with_fx.effects, 10)  # the launcher's realised effects, which a run with effects logs
         # the single effects lane too, so that the two parts take about as long
         run_single(with_fx, duration=0.05)
         return
