@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.lockstep import ROOT, lockstep_rate  # noqa: E402
 from dstr.config import load_config  # noqa: E402
-from recording.mcaplog import log_arrays, read_log  # noqa: E402
+from recording.logread import log_arrays  # noqa: E402
 
 __all__ = ["main"]
 
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
                 for c in comps:
                     r = lockstep_rate(tr, args.duration, record=True, log_dir=tmp, compression=c)
                     on[c]["rates"].append(r["steps_per_s"])
-                    a = log_arrays(read_log(r["log"]))
+                    a = log_arrays(r["log"])
                     on[c]["missing"].append(sum(len(v) for v in a.missing.values()) + (r["steps"] - a.n) * 3)
                     on[c]["bytes"].append(Path(r["log"]).stat().st_size)
                     Path(r["log"]).unlink()

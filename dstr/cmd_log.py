@@ -21,7 +21,8 @@ class LogInputError(ValueError):
 
 
 def load_log(path: str):
-    """Read a dstr MCAP log and its validated config: ``(LogData, Config)``.
+    """Read a dstr MCAP log in one pass, with its validated config: ``(LogData, LogArrays,
+    applied, Config)`` (:func:`recording.logread.read_arrays`).
 
     Raises
     ------
@@ -30,7 +31,7 @@ def load_log(path: str):
     """
     from pathlib import Path
 
-    from recording.mcaplog import read_log
+    from recording.logread import LogFormatError, read_arrays
 
     p = Path(path)
     if not p.is_file():
@@ -41,7 +42,10 @@ def load_log(path: str):
         magic = f.read(8)
     if magic != b"\x89MCAP0\r\n":
         raise LogInputError(f"{path}: not an MCAP file (no MCAP magic at its start)")
-    L = read_log(p)
+    try:
+        L, a, applied = read_arrays(p)
+    except LogFormatError as exc:
+        raise LogInputError(f"{path}: {exc}") from None
     try:
         d = L.config
     except ValueError as exc:
@@ -54,7 +58,7 @@ def load_log(path: str):
         validate(cfg)
     except ConfigError as exc:
         raise LogInputError(f"{path}: its logged config is not valid: {exc}") from None
-    return L, cfg
+    return L, a, applied, cfg
 
 
 def _load_or_say(command: str, path: str):
@@ -72,8 +76,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     loaded = _load_or_say("report", args.log)
     if loaded is None:
         return EXIT_USAGE
-    L, cfg = loaded
-    summary, sys_, a, V = report_log(L, cfg, args.log)
+    L, a, applied, cfg = loaded
+    summary, sys_, V = report_log(L, a, cfg, args.log)
     if args.csv and a.n:
         write_csv(args.csv, sys_, a, V)
         summary["csv"] = args.csv
@@ -82,7 +86,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         from plant_sim.trace_file import write_trace
 
         try:
-            cols = latency_trace(L, cfg)
+            cols = latency_trace(L, applied, cfg)
         except ValueError as exc:
             raise ConfigError(f"--latency-trace: {exc}") from None
         try:
@@ -103,8 +107,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     loaded = _load_or_say("replay", args.log)
     if loaded is None:
         return EXIT_USAGE
-    L, cfg = loaded
-    res = replay_log(L, cfg)
+    L, a, _, cfg = loaded
+    res = replay_log(L, a, cfg)
     res["log"] = args.log
     emit(res, args.json, lambda: replay_text(res))
     return EXIT_OK if res["ok"] else EXIT_FAIL

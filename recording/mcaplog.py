@@ -1,4 +1,4 @@
-"""The MCAP log: channels, schemas, the writer, and a reader that recovers truncated files.
+"""The MCAP log: channels, schemas and the writer (:mod:`recording.logread` reads it).
 
 Channels (``json`` messages with ``jsonschema`` schemas, so Foxglove plots
 them without conversion): ``/dstr/measurement``, ``/dstr/actuation``,
@@ -23,18 +23,12 @@ realised effects per sample.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import platform
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-__all__ = ["DiskError", "FLUSH_DELAY_ENV", "TOPICS", "SCHEMAS", "LogWriter", "LogData", "read_log", "versions",
-           "EFFECTS_ATTACHMENT"]
+__all__ = ["DiskError", "FLUSH_DELAY_ENV", "TOPICS", "SCHEMAS", "LogWriter", "versions", "EFFECTS_ATTACHMENT"]
 
 #: The attachment that holds a run's realised effects: the CSV of plant_sim.trace_file, one
 #: row per sample k = 0..N (jitter_s, meas_lost, act_lost, noise_x1, noise_x2), written by
@@ -381,181 +375,3 @@ def _spool_chunk_index(w) -> bool:
         return False
     setattr(w, name, _SpooledChunkIndex())
     return True
-
-
-@dataclass
-class LogData:
-    """Everything in a log, grouped by channel key; messages are dicts in log order.
-
-    ``complete`` is False when the file had no valid footer (the recorder was
-    killed) and was read by the recovering stream reader; ``error`` says
-    where reading stopped.
-    """
-
-    messages: dict
-    log_times: dict
-    metadata: dict
-    complete: bool
-    error: str = ""
-    #: attachments by name (bytes): :data:`EFFECTS_ATTACHMENT` holds a run's realised effects
-    attachments: dict = field(default_factory=dict)
-
-    @property
-    def effects(self) -> dict | None:
-        """The realised effects of the run, {column: list of float} per sample k
-        (:mod:`plant_sim.trace_file`'s columns), or None for a run without effects."""
-        data = self.attachments.get(EFFECTS_ATTACHMENT)
-        if data is None:
-            return None
-        rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
-        head = rows[0]
-        return {c: [float(r[j]) for r in rows[1:]] for j, c in enumerate(head)}
-
-    def lost_measurements(self) -> set[int]:
-        """Samples whose measurement the simulated network lost (none were sent)."""
-        fx = self.effects
-        if not fx or "meas_lost" not in fx:
-            return set()
-        return {k for k, v in enumerate(fx["meas_lost"]) if v != 0.0}
-
-    @property
-    def config(self) -> dict | None:
-        md = self.metadata.get("dstr.config")
-        return json.loads(md["config"]) if md and "config" in md else None
-
-    @property
-    def run(self) -> dict:
-        out = {}
-        for k, v in self.metadata.get("dstr.run", {}).items():
-            try:
-                out[k] = json.loads(v)
-            except ValueError:
-                out[k] = v  # plain strings (run id, clock) are stored as they are
-        return out
-
-    def by_seq(self, key: str) -> tuple[dict, list[int], list[int]]:
-        """First message per seq, plus the duplicated and missing seqs in 0..max."""
-        first: dict = {}
-        dups = []
-        for m in self.messages.get(key, []):
-            s = m["seq"]
-            if s in first:
-                dups.append(s)
-            else:
-                first[s] = m
-        if not first:
-            return first, dups, []
-        hi = max(first)
-        missing = [s for s in range(hi + 1) if s not in first]
-        return first, dups, missing
-
-
-def read_log(path) -> LogData:
-    """Read a log; a file without a footer is recovered up to its last complete record.
-
-    Parameters
-    ----------
-    path : str or Path
-        The ``.mcap`` file.
-    """
-    from mcap.records import Channel as McChannel
-    from mcap.records import Attachment, Footer, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"log not found: {path}")
-    topic_key = {v: k for k, v in TOPICS.items()}
-    chan: dict = {}
-    msgs: dict = {k: [] for k in TOPICS}
-    times: dict = {k: [] for k in TOPICS}
-    meta: dict = {}
-    attach: dict = {}
-    complete = False
-    err = ""
-    with open(path, "rb") as f:
-        reader = StreamReader(f, record_size_limit=1 << 28)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, McChannel):
-                    chan[rec.id] = topic_key.get(rec.topic)
-                elif isinstance(rec, Message):
-                    key = chan.get(rec.channel_id)
-                    if key is not None:
-                        msgs[key].append(json.loads(rec.data))
-                        times[key].append(rec.log_time)
-                elif isinstance(rec, Metadata):
-                    meta[rec.name] = dict(rec.metadata)
-                elif isinstance(rec, Attachment):
-                    attach[rec.name] = bytes(rec.data)
-                elif isinstance(rec, Footer):
-                    complete = True
-        except Exception as exc:  # truncated tail: keep everything read so far
-            err = f"{type(exc).__name__}: {exc}"
-    return LogData(msgs, {k: np.array(v, dtype=np.int64) for k, v in times.items()}, meta, complete, err, attach)
-
-
-@dataclass
-class LogArrays:
-    """Per-sample arrays for the samples present on all three loop channels (k = 0..n-1).
-
-    ``n`` is the length of the gap-free prefix; gaps and duplicates are listed per channel.
-    """
-
-    n: int
-    x: np.ndarray
-    u: np.ndarray
-    r: np.ndarray
-    xm: np.ndarray
-    theta: np.ndarray
-    meas: list
-    act: list
-    tele: list
-    act_log_ns: np.ndarray
-    duplicates: dict = field(default_factory=dict)
-    missing: dict = field(default_factory=dict)
-    #: (n,) True where the simulated network lost the measurement: nothing was measured or
-    #: sent (x is NaN, u is 0, ``meas`` and ``act`` hold None there)
-    lost: np.ndarray | None = None
-
-
-def log_arrays(L: LogData) -> LogArrays:
-    """Assemble the loop's trajectories from a log (first copy of each seq wins)."""
-    per = {}
-    dups, missing = {}, {}
-    for key in ("meas", "act", "tele"):
-        first, d, mi = L.by_seq(key)
-        per[key] = first
-        dups[key] = d
-        missing[key] = mi
-    lost = L.lost_measurements()
-    if lost:
-        # a lost measurement was never sent, and neither was its actuation: not missing
-        for key in ("meas", "act"):
-            missing[key] = [k for k in missing[key] if k not in lost]
-    n = 0
-    while n in per["tele"] and ((n in per["meas"] and n in per["act"]) or n in lost):
-        n += 1
-    meas = [per["meas"].get(k) for k in range(n)]
-    act = [per["act"].get(k) for k in range(n)]
-    tele = [per["tele"][k] for k in range(n)]
-    # log_time of the first copy of each actuation
-    times = {}
-    for m, t in zip(L.messages["act"], L.log_times["act"]):
-        times.setdefault(m["seq"], int(t))
-    nan = float("nan")
-    return LogArrays(
-        n=n,
-        x=np.array([[m["x1"], m["x2"]] if m else [nan, nan] for m in meas], dtype=float).reshape(n, 2),
-        u=np.array([m["u"] if m else 0.0 for m in act], dtype=float),
-        r=np.array([m["r"] for m in tele], dtype=float),
-        xm=np.array([[m["xm1"], m["xm2"]] for m in tele], dtype=float).reshape(n, 2),
-        theta=np.array([[m["theta1"], m["theta2"], m["theta_r"]] for m in tele], dtype=float).reshape(n, 3),
-        meas=meas, act=act, tele=tele,
-        act_log_ns=np.array([times.get(k, 0) for k in range(n)], dtype=np.int64),
-        duplicates=dups, missing=missing,
-        lost=np.array([k in lost for k in range(n)], dtype=bool),
-    )
-
-
-__all__ += ["LogArrays", "log_arrays"]

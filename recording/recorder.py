@@ -3,7 +3,7 @@
 It stays off the control loop: it only listens. configure (transport, MCAP
 writer, metadata) -> run (receive -> decode -> write; flush a chunk every
 ``flush_s``) -> close (finalise the file on SIGINT/SIGTERM or when idle).
-After a SIGKILL the file has no footer, and :func:`recording.mcaplog.read_log`
+After a SIGKILL the file has no footer, and :func:`recording.logread.read_log`
 recovers every message up to the last flushed chunk.
 
 Frames that fail decoding, whose kind does not belong on the channel they

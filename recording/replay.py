@@ -10,47 +10,61 @@ status is 1.
 
 from __future__ import annotations
 
+import numpy as np
+
 from controller.command import command_value
 from controller.kernel import DirectSTR, kernel_hold, kernel_step
-from recording.mcaplog import LogData, log_arrays
+from recording.logread import LogArrays, LogData
 from study.system import build_system, command_from_config, design_from_config
 
 __all__ = ["replay_log", "replay_text"]
 
 
-def replay_log(L: LogData, cfg) -> dict:
+#: Samples compared per block: the block's logged values become Python floats at once (the
+#: comparison is per sample), and memory stays that of the log's arrays.
+_BLOCK = 1 << 16
+
+
+def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
     """Replay a read log through a fresh kernel; returns ``{"ok", "samples", "mismatch", ...}``.
 
     Parameters
     ----------
-    L : LogData
-        From :func:`recording.mcaplog.read_log`.
+    L, a : LogData, LogArrays
+        From :func:`recording.logread.read_arrays`.
     cfg : dstr.config.Config
         The run's config, rebuilt from the log's ``dstr.config`` record and validated.
     """
-    a = log_arrays(L)
     h = cfg.simulation.h
     k_ = DirectSTR(design_from_config(cfg), h, cfg.adaptation.theta0, cfg.adaptation.xm0)
     ck, cp = command_from_config(cfg.command).compile()
     st = k_.state
     names = ("xm1", "xm2", "theta1", "theta2", "theta_r")
-    for k in range(a.n):
-        meas, act, tele = a.meas[k], a.act[k], a.tele[k]
-        r = command_value(ck, cp, k * h)
-        if tele["r"] != r:
-            return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "r", "logged": tele["r"], "replayed": r}}
-        for i, nm in enumerate(names):
-            if tele[nm] != st[i]:
-                return {"ok": False, "samples": k,
-                        "mismatch": {"seq": k, "field": nm, "logged": tele[nm], "replayed": float(st[i])}}
-        if meas is None:
-            # the simulated network lost measurement k (the log's realised effects say so): no
-            # update and no actuation, the model advances
-            kernel_hold(k_.coef, st, r)
-            continue
-        u = kernel_step(k_.coef, st, meas["x1"], meas["x2"], r)
-        if act["u"] != u:
-            return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "u", "logged": act["u"], "replayed": u}}
+    for k0 in range(0, a.n, _BLOCK):
+        k1 = min(a.n, k0 + _BLOCK)
+        # the logged values as Python floats, row by row: tele (r, xm1, xm2, theta1, theta2, theta_r)
+        tele = np.column_stack([a.r[k0:k1], a.xm[k0:k1], a.theta[k0:k1]]).tolist()
+        x = a.x[k0:k1].tolist()
+        u_log = a.u[k0:k1].tolist()
+        has = a.has_meas[k0:k1].tolist()
+        for j in range(k1 - k0):
+            k = k0 + j
+            row = tele[j]
+            r = command_value(ck, cp, k * h)
+            if row[0] != r:
+                return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "r", "logged": row[0], "replayed": r}}
+            for i, nm in enumerate(names):
+                if row[i + 1] != st[i]:
+                    return {"ok": False, "samples": k,
+                            "mismatch": {"seq": k, "field": nm, "logged": row[i + 1], "replayed": float(st[i])}}
+            if not has[j]:
+                # the simulated network lost measurement k (the log's realised effects say so): no
+                # update and no actuation, the model advances
+                kernel_hold(k_.coef, st, r)
+                continue
+            u = kernel_step(k_.coef, st, x[j][0], x[j][1], r)
+            if u_log[j] != u:
+                return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "u", "logged": u_log[j], "replayed": u}}
     N = build_system(cfg).N  # None: a run until stopped has no expected length
     return {"ok": a.n > 0, "samples": a.n, "mismatch": None, "log_complete": L.complete,
             "expected_samples": None if N is None else N + 1}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recording.mcaplog import LogArrays, LogData, log_arrays
+from recording.logread import LogArrays, LogData
 from study.metrics import closed_loop_metrics
 from study.system import build_system
 
@@ -26,42 +26,26 @@ def latency_stats(ns: np.ndarray) -> dict:
 
 
 def _timing(a: LogArrays) -> dict:
-    """The per-sample timestamps (ns) of the samples with both a measurement and an actuation
-    (a sample whose measurement the simulated network lost has neither); ``prev`` pairs the
-    plant's receipt of actuation k (sent in measurement k + 1) with actuation k."""
-    ks = [k for k in range(a.n) if a.meas[k] is not None and a.act[k] is not None]
-    out = {
-        "meas_send": np.array([a.meas[k]["send_ns"] for k in ks], dtype=np.int64),
-        "recv": np.array([a.act[k]["meas_recv_ns"] for k in ks], dtype=np.int64),
-        "act_send": np.array([a.act[k]["send_ns"] for k in ks], dtype=np.int64),
-        "step": np.array([a.act[k].get("step_ns", 0) for k in ks], dtype=np.int64),
-        "act_log": np.array([a.act_log_ns[k] for k in ks], dtype=np.int64),
-    }
-    pk = [k for k in ks if k + 1 < a.n and a.meas[k + 1] is not None]
-    out["prev"] = np.array([a.meas[k + 1].get("prev_act_recv_ns", 0) for k in pk], dtype=np.int64)
-    out["prev_act_send"] = np.array([a.act[k]["send_ns"] for k in pk], dtype=np.int64)
-    out["prev_meas_send"] = np.array([a.meas[k]["send_ns"] for k in pk], dtype=np.int64)
-    return out
+    """The per-sample timestamps (ns) of the samples with both a measurement and an actuation (a
+    sample whose measurement the simulated network lost has neither): views when every sample
+    has both."""
+    both = a.has_meas & a.has_act
+    sel = slice(None) if both.all() else both
+    return {"meas_send": a.meas_send_ns[sel], "recv": a.meas_recv_ns[sel], "act_send": a.act_send_ns[sel],
+            "step": a.step_ns[sel], "act_log": a.act_log_ns[sel]}
 
 
 def _hops(a: LogArrays) -> dict:
     T = _timing(a)
-    meas_send, recv, act_send = T["meas_send"], T["recv"], T["act_send"]
-    out = {
-        "plant_to_controller": latency_stats(recv - meas_send),
-        "controller_step": latency_stats(T["step"]),
-        "controller_in_to_out": latency_stats(act_send - recv),
-        "controller_to_recorder": latency_stats(T["act_log"] - act_send),
-        "sensor_to_actuator_send": latency_stats(act_send - meas_send),
-    }
-    prev = T["prev"]
-    if prev.size and np.all(prev > 0):
-        out["controller_to_plant"] = latency_stats(prev - T["prev_act_send"])
-        out["sensor_to_actuator"] = latency_stats(prev - T["prev_meas_send"])
-    return out
+    # one hop at a time: each difference is a temporary of the run's length
+    return {"plant_to_controller": latency_stats(T["recv"] - T["meas_send"]),
+            "controller_step": latency_stats(T["step"]),
+            "controller_in_to_out": latency_stats(T["act_send"] - T["recv"]),
+            "controller_to_recorder": latency_stats(T["act_log"] - T["act_send"]),
+            "sensor_to_actuator_send": latency_stats(T["act_send"] - T["meas_send"])}
 
 
-def latency_trace(L: LogData, cfg) -> dict:
+def latency_trace(L: LogData, applied: dict, cfg) -> dict:
     """A real-time run's timing as trace columns for the lockstep loop (:mod:`plant_sim.trace_file`).
 
     Row k: ``jitter_s`` = the latency the bus and the operating system added to actuation k
@@ -69,6 +53,15 @@ def latency_trace(L: LogData, cfg) -> dict:
     the same ``simulation.tau`` applies u_k at t_k + tau + jitter_s[k], as the real-time plant
     did; ``act_lost`` = 1 where no actuation answering sample k was applied (lost, late or
     skipped), with jitter 0. Rows k = 0..N of the run's config.
+
+    Parameters
+    ----------
+    L : LogData
+        The log's records (:func:`recording.logread.read_arrays`).
+    applied : dict
+        Its ``/dstr/applied`` actuations as columns ``t_meas``, ``latency_s`` [s], in log order.
+    cfg : dstr.config.Config
+        The run's config.
 
     Raises
     ------
@@ -78,42 +71,41 @@ def latency_trace(L: LogData, cfg) -> dict:
     if L.run.get("mode") != "realtime":
         raise ValueError(f"the log is of a {L.run.get('mode')!r} run; the latencies come from a real-time run's "
                          "/dstr/applied channel")
-    ev = L.messages.get("applied", [])
-    if not ev:
+    t_meas, lat = applied["t_meas"], applied["latency_s"]
+    if not t_meas.size:
         raise ValueError("the log holds no applied actuation (/dstr/applied)")
     h = cfg.simulation.h
-    ks = [int(round(e["t_meas"] / h)) for e in ev]
+    ks = np.rint(t_meas / h).astype(np.int64)
     T = cfg.simulation.duration
-    n = int(round(T / h)) + 1 if np.isfinite(T) else max(ks) + 1  # a run until stopped: up to its last sample
+    n = int(round(T / h)) + 1 if np.isfinite(T) else int(ks.max()) + 1  # a run until stopped: up to its last sample
     jit = np.zeros(n)
     lost = np.ones(n)
-    for e, k in zip(ev, ks):
-        if 0 <= k < n and lost[k] == 1.0:  # the first actuation applied for sample k
-            jit[k] = max(0.0, float(e["latency_s"]))
-            lost[k] = 0.0
+    inside = np.flatnonzero((ks >= 0) & (ks < n))
+    k_in, first = np.unique(ks[inside], return_index=True)  # the first actuation applied for sample k
+    jit[k_in] = np.maximum(0.0, lat[inside[first]])
+    lost[k_in] = 0.0
     return {"jitter_s": jit, "act_lost": lost}
 
 
-def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarray]:
-    """Analyse a read log: (summary dict, system, arrays, V).
+def report_log(L: LogData, a: LogArrays, cfg, path) -> tuple[dict, object, np.ndarray]:
+    """Analyse a read log: (summary dict, system, V).
 
     Parameters
     ----------
-    L : LogData
-        From :func:`recording.mcaplog.read_log`.
+    L, a : LogData, LogArrays
+        From :func:`recording.logread.read_arrays`.
     cfg : dstr.config.Config
         The run's config, rebuilt from the log's ``dstr.config`` record and validated.
     path : str or Path
         The log's path (named in the summary).
     """
     sys_ = build_system(cfg)
-    a = log_arrays(L)
     summary = {
         "log": str(path),
         "complete_file": L.complete,
         "read_error": L.error or None,
         "run": L.run,
-        "messages": {k: len(v) for k, v in L.messages.items()},
+        "messages": dict(L.counts),
         "duplicates": {k: len(v) for k, v in a.duplicates.items()},
         "missing": {k: len(v) for k, v in a.missing.items()},
         "missing_first": {k: v[:10] for k, v in a.missing.items() if v},
@@ -159,7 +151,7 @@ def report_log(L: LogData, cfg, path) -> tuple[dict, object, LogArrays, np.ndarr
     outcome = _metadata_json(L.metadata.get("dstr.outcome"))
     summary["outcome"] = outcome or None
     summary["counters"] = (outcome or {}).get("counters", {})
-    return summary, sys_, a, V
+    return summary, sys_, V
 
 
 #: END status codes (controller.service / plant_sim.service).

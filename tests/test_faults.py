@@ -47,7 +47,7 @@ from bus.transport import Channel, open_transport
 from dstr.config import with_overrides
 from dstr.launcher import run
 from dstr.summary import summary_text
-from recording.mcaplog import read_log
+from recording.logread import read_log
 from study.sampled import run_single
 from study.system import build_system
 from tests.conftest import ROOT, alive, children_of, dstr_main, run_all_at_once, uncompressed

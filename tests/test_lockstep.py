@@ -166,14 +166,14 @@ def test_every_effect_on_is_bit_identical_to_the_in_process_run(seed_cfg, transp
     assert rep.returncode == 0 and s["samples"] == 2001 and not any(s["missing"].values()), s["missing"]
     assert s["effects"] == {"meas_lost": ref.counters["meas_lost"], "act_lost": ref.counters["act_lost"],
                             "samples": 2001}
-    from recording.mcaplog import read_log
+    from recording.logread import read_log
 
     L = read_log(log)
     seqs = {ch: {m["seq"] for m in L.messages[ch]} for ch in ("meas", "act", "tele")}  # retransmissions once
     lost = set(np.flatnonzero(np.isnan(ref.rec[:, 11])).tolist())  # the in-process run's lost measurements
     assert seqs["meas"] == seqs["act"] == set(range(2001)) - lost and len(lost) == ref.counters["meas_lost"]
     assert seqs["tele"] == set(range(2001))  # telemetry for the held samples too
-    assert L.lost_measurements() == lost
+    assert set(L.lost_measurements().tolist()) == lost
     rp = dstr_main("replay", log)
     assert rp.returncode == 0 and "replay OK: 2001 samples" in rp.stdout, rp.stdout + rp.stderr
 

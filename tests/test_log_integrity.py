@@ -21,7 +21,8 @@ import pytest
 from dstr.config import with_overrides
 from dstr.launcher import run
 from dstr.output import EXIT_LOG_INCOMPLETE, EXIT_USAGE
-from recording.mcaplog import FLUSH_DELAY_ENV, read_log
+from recording.logread import read_log
+from recording.mcaplog import FLUSH_DELAY_ENV
 from recording.seqranges import SeqRanges, missing_ranges, ranges_of
 from study.sampled import run_single
 from study.system import build_system

@@ -14,7 +14,8 @@ from mcap.reader import make_reader
 
 from dstr.config import LOG_COMPRESSIONS, with_overrides
 from dstr.launcher import run
-from recording.mcaplog import TOPICS, read_log
+from recording.logread import read_log
+from recording.mcaplog import TOPICS
 from tests.conftest import dstr_main, uncompressed
 
 BUS = ("zenoh", "can")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recording.mcaplog import LogArrays
+from recording.logread import LogArrays
 from recording.report import write_plots as write_report_plots
 from study.metrics import Metrics
 from study.plots import PLOT_FILES, figure_departure, figure_heatmap, figure_max_dV, fmt_sig, write_plots
@@ -90,9 +90,10 @@ def test_report_plots_are_written(seed_sys, tmp_path):
     t = np.arange(n) * seed_sys.h
     x = np.c_[np.sin(t), np.cos(t)]
     send = 1_000_000 * np.arange(n)
-    meas = [{"send_ns": int(s)} for s in send]
-    act = [{"send_ns": int(s) + 300_000 + 1000 * (k % 7), "meas_recv_ns": int(s) + 150_000} for k, s in enumerate(send)]
-    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)) + t[:, None], meas, act, [], send)
+    yes = np.ones(n, dtype=bool)
+    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)) + t[:, None], yes, yes,
+                  meas_send_ns=send, meas_recv_ns=send + 150_000, act_send_ns=send + 300_000 + 1000 * (np.arange(n) % 7),
+                  act_log_ns=send, step_ns=np.zeros(n, dtype=np.int64))
     files = write_report_plots(tmp_path, seed_sys, a, np.exp(-t), None, config_name="run-1")
     assert [f.rsplit("/", 1)[-1] for f in files] == ["states.png", "tracking_error.png", "gains.png",
                                                      "lyapunov.png", "latency.png"]
@@ -133,9 +134,9 @@ def test_report_plots_of_a_long_run_draw_envelopes_and_say_so(seed_sys, tmp_path
     t = np.arange(n) * seed_sys.h
     x = np.c_[np.sin(0.01 * t), np.cos(0.01 * t)]
     x[12_345, 0] = 9.0
-    meas = [{"send_ns": 0}] * n
-    act = [{"send_ns": 300_000, "meas_recv_ns": 150_000}] * n
-    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)), meas, act, [], np.zeros(n))
+    yes, ns = np.ones(n, dtype=bool), np.zeros(n, dtype=np.int64)
+    a = LogArrays(n, x, np.zeros(n), np.zeros(n), 0.9 * x, np.zeros((n, 3)), yes, yes, meas_send_ns=ns,
+                  meas_recv_ns=ns + 150_000, act_send_ns=ns + 300_000, act_log_ns=ns, step_ns=ns)
     drawn = []
     real_savefig = plt.Figure.savefig
 

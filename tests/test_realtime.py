@@ -21,7 +21,7 @@ from controller.realtime import CYCLE_OK, LOG_COLUMNS, address_of, cycle_workspa
 from dstr.config import ConfigError, with_overrides
 from dstr.launcher import run
 from dstr.processes import loop_cpus
-from recording.mcaplog import read_log
+from recording.logread import read_log
 from study.realtime_summary import realtime_summary
 from study.system import build_system
 from tests.conftest import ROOT, FeederBus
@@ -428,7 +428,7 @@ def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_r
     import json
 
     from dstr.config import config_from_dict, config_to_dict, validate
-    from recording.mcaplog import read_log
+    from recording.logread import read_log
     from tests.conftest import dstr_main
 
     d = config_to_dict(with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=2.0))

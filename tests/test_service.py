@@ -62,7 +62,7 @@ def _wait_for_log(p: subprocess.Popen, log: Path, size: int, timeout: float = 90
 
 def _wait_for_actuations(p: subprocess.Popen, log: Path, n: int, timeout: float = 90.0) -> None:
     """Until the (unfinished) log holds ``n`` actuation frames; fails on timeout or exit."""
-    from recording.mcaplog import read_log
+    from recording.logread import read_log
 
     _wait_until(p, lambda: len(read_log(log).messages.get("act", ())) >= n, f"hold {n} actuations", timeout, 0.2)
 
@@ -144,7 +144,7 @@ def test_a_window_bounds_the_processes_arrays(tmp_path):
     of the plant and the controller is 1000 rows long, the summary's figures are those of the last
     1000 samples, and they equal the same figures computed from the log's samples."""
     from dstr.launcher import run
-    from recording.mcaplog import log_arrays, read_log
+    from recording.logread import log_arrays
     from study.metrics import closed_loop_metrics
     from study.system import build_system
 
@@ -180,7 +180,7 @@ def test_a_window_bounds_the_processes_arrays(tmp_path):
     # waiting for the last actuation (its row of that sample has no u)
     assert 999 <= k1 - k0 + 1 <= 1000 and k1 == o.steps - 1, (o.metrics_window, o.steps)
     assert o.log_complete is True, o.log_missing
-    a = log_arrays(read_log(log))
+    a = log_arrays(log)
     assert a.n > k1
     sl = slice(k0, k1 + 1)
     assert np.array_equal(o.x, a.x[sl]) and np.array_equal(o.u, a.u[sl]) and np.array_equal(o.theta, a.theta[sl])

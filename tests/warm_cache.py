@@ -18,7 +18,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see dstr/cli.py
 
 #: "services": every kernel of the plant's and the controller's services, in both run modes, with
 #: and without effects, and the in-process runner's single lane with effects; "studies": the rest of the in-process runner
-#: (single and batch, with and without effects), the continuous loop and the metrics.
+#: (single and batch, with and without effects), the continuous loop, the metrics and the log reader.
 PARTS = ("services", "studies")
 
 
@@ -65,7 +65,12 @@ def warm(part: str) -> None:
         # the single effects lane too, so that the two parts take about as long
         run_single(with_fx, duration=0.05)
         return
+    from recording.logread import _gather, _index_chunk
     from study.continuous import simulate_continuous
+
+    # the log reader's chunk scan (dstr report, dstr replay)
+    buf, rec = np.zeros(9, dtype=np.uint8), np.zeros((2, 5), dtype=np.int64)
+    _gather(buf, rec, _index_chunk(buf, rec), 1, np.zeros(16, dtype=np.uint8), np.zeros(2, dtype=np.int64))
 
     ref = simulate_continuous(sys_, duration=0.05, dt=0.001)
     run_single(sys_, duration=0.05, eref=np.ascontiguousarray(ref.e))

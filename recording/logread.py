@@ -1,0 +1,522 @@
+"""Reading a dstr MCAP log: one pass over its records, chunk by chunk, in memory that does not
+hold its messages.
+
+:func:`read_arrays` is what `dstr report` and `dstr replay` read a log with: the loop's
+three channels go straight into per-sample columns (first copy of each ``seq`` wins), the
+small channels stay as messages, and the messages themselves are dropped chunk by chunk.
+:func:`read_log` keeps every message as a dict (tests, small logs).
+
+The file is walked record by record (the 9-byte opcode-and-length framing of the MCAP
+specification); every record dstr reads is parsed by the ``mcap`` library's own record
+classes, and the index records (one per channel per chunk, with an entry per message) are
+skipped rather than parsed: parsing them cost more than everything else together. Inside a
+decompressed chunk, a compiled pass (:func:`_index_chunk`) finds the records, and the JSON
+bodies of one channel are parsed by ``orjson`` in one call, as one JSON array. A file without
+a footer (the recorder was killed) is read up to its last complete record; ``error`` says
+where reading stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from recording.mcaplog import EFFECTS_ATTACHMENT, TOPICS
+
+__all__ = ["LogData", "LogArrays", "LogFormatError", "read_log", "read_arrays", "log_arrays", "LOOP_FIELDS",
+           "RECORD_SIZE_LIMIT"]
+
+_MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")
+# MCAP opcodes (the specification's; mcap.opcode.Opcode has the same values)
+_CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA, _FOOTER = 0x04, 0x05, 0x06, 0x09, 0x0C, 0x02
+#: Largest record a reader accepts [bytes]: a corrupt length field must not make it allocate gigabytes.
+RECORD_SIZE_LIMIT = 1 << 28
+
+#: The body fields each loop channel contributes to :class:`LogArrays`, with their dtype (the
+#: seq places them): x = (x1, x2), u, r, xm = (xm1, xm2), theta = (theta1, theta2, theta_r),
+#: and the timestamps [ns] of the latency figures.
+LOOP_FIELDS = {
+    "meas": (("x1", "f8"), ("x2", "f8"), ("send_ns", "i8")),
+    "act": (("u", "f8"), ("meas_recv_ns", "i8"), ("step_ns", "i8"), ("send_ns", "i8")),
+    "tele": (("r", "f8"), ("xm1", "f8"), ("xm2", "f8"), ("theta1", "f8"), ("theta2", "f8"), ("theta_r", "f8")),
+}
+
+
+class LogFormatError(ValueError):
+    """A log whose records or messages are not those of a dstr log (the message says which)."""
+
+
+@njit(cache=True, nogil=True)
+def _index_chunk(buf, rec):
+    """Records of a decompressed chunk: rows (opcode, content start, content end, channel id,
+    log_time) of ``rec``; channel id -1 for a record that is not a message. Returns how many
+    (a record that runs past the end stops the scan: the chunk is torn)."""
+    off = 0
+    n = 0
+    size = buf.shape[0]
+    while off + 9 <= size and n < rec.shape[0]:
+        ln = np.int64(0)
+        for i in range(8):
+            ln |= np.int64(buf[off + 1 + i]) << (8 * i)
+        s = off + 9
+        if ln < 0 or ln > size - s:
+            break
+        e = s + ln
+        op = buf[off]
+        rec[n, 0] = op
+        rec[n, 1] = s
+        rec[n, 2] = e
+        rec[n, 3] = -1
+        if op == 5 and ln >= 22:  # Message: channel_id u16, sequence u32, log_time u64, publish_time u64, data
+            rec[n, 3] = np.int64(buf[s]) | (np.int64(buf[s + 1]) << 8)
+            lt = np.int64(0)
+            for i in range(8):
+                lt |= np.int64(buf[s + 6 + i]) << (8 * i)
+            rec[n, 4] = lt
+        n += 1
+        off = e
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _gather(buf, rec, n, cid, out, times):
+    """The bodies of channel ``cid``'s messages among the first ``n`` records, written to
+    ``out`` as one JSON array (``[body,body,...]``), their log_times to ``times``. Returns
+    (bytes written, messages)."""
+    j = 1
+    m = 0
+    out[0] = 91  # [
+    for r in range(n):
+        if rec[r, 3] == cid:
+            if m > 0:
+                out[j] = 44  # ,
+                j += 1
+            s = rec[r, 1] + 22
+            e = rec[r, 2]
+            out[j:j + e - s] = buf[s:e]
+            j += e - s
+            times[m] = rec[r, 4]
+            m += 1
+    out[j] = 93  # ]
+    return j + 1, m
+
+
+class _Pass:
+    """One pass over a log's records: metadata, attachments and channels as they come, and the
+    messages as batches (channel key, list of body dicts, (m,) int64 log_times), per chunk and
+    channel, in the file's order within each channel."""
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+        self.metadata: dict = {}
+        self.attachments: dict = {}
+        self.complete = False
+        self.error = ""
+        self._key: dict = {}  # channel id -> channel key (TOPICS), None for a channel dstr does not know
+        self._topic_key = {v: k for k, v in TOPICS.items()}
+
+    def batches(self):
+        import orjson  # noqa: F401  (imported here: a missing install fails before the file is read)
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+
+        def stream(b: bytes):
+            return ReadDataStream(io.BytesIO(b))
+
+        with open(self.path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if f.read(8) != _MAGIC:
+                raise LogFormatError("not an MCAP file (no MCAP magic at its start)")
+            pos = 8
+            try:
+                while True:
+                    head = f.read(9)
+                    if len(head) < 9:
+                        raise EOFError(f"the file ends at byte {pos} inside a record header, before any footer"
+                                       if head else f"the file ends at byte {pos}, before any footer")
+                    op, ln = _HEAD.unpack(head)
+                    if ln > RECORD_SIZE_LIMIT or pos + 9 + ln > size:
+                        raise EOFError(f"the record at byte {pos} ({ln} bytes) runs past the end of the file "
+                                       f"({size} bytes)" if ln <= RECORD_SIZE_LIMIT else
+                                       f"the record at byte {pos} claims {ln} bytes, more than "
+                                       f"{RECORD_SIZE_LIMIT} (corrupt)")
+                    pos += 9 + ln
+                    if op == _CHUNK:
+                        yield from self._chunk(Chunk.read(stream(f.read(ln))))
+                    elif op == _CHANNEL:
+                        self._channel(Channel.read(stream(f.read(ln))))
+                    elif op == _MESSAGE:
+                        m = Message.read(stream(f.read(ln)), ln)
+                        key = self._key.get(m.channel_id)
+                        if key is not None:
+                            yield key, [json.loads(m.data)], np.array([m.log_time], dtype=np.int64)
+                    elif op == _METADATA:
+                        md = Metadata.read(stream(f.read(ln)))
+                        self.metadata[md.name] = dict(md.metadata)
+                    elif op == _ATTACHMENT:
+                        at = Attachment.read(stream(f.read(ln)))
+                        self.attachments[at.name] = bytes(at.data)
+                    elif op == _FOOTER:
+                        self.complete = True
+                        return
+                    else:  # header, schemas, the index and summary records: not needed
+                        f.seek(ln, 1)
+            except LogFormatError:
+                raise
+            except Exception as exc:  # a truncated or torn tail: everything read so far is kept
+                self.error = f"{type(exc).__name__}: {exc}"
+
+    def _channel(self, ch) -> None:
+        self._key[ch.id] = self._topic_key.get(ch.topic)
+
+    def _chunk(self, chunk):
+        import orjson
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel
+
+        if chunk.compression == "zstd":
+            import zstandard
+
+            raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            raw = lz4.frame.decompress(chunk.data)
+        elif chunk.compression == "":
+            raw = chunk.data
+        else:
+            raise LogFormatError(f"a chunk compressed with {chunk.compression!r}, which dstr does "
+                                 "not read (zstd, lz4 or none)")
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        rec = np.empty((buf.shape[0] // 9 + 1, 5), dtype=np.int64)
+        n = _index_chunk(buf, rec)
+        rec = rec[:n]
+        for r in np.flatnonzero(rec[:, 0] == _CHANNEL):  # channels are registered inside the first chunk
+            self._channel(Channel.read(ReadDataStream(io.BytesIO(raw[rec[r, 1]:rec[r, 2]]))))
+        ids = np.unique(rec[rec[:, 3] >= 0, 3])
+        if not ids.size:
+            return
+        out = np.empty(buf.shape[0] + 2, dtype=np.uint8)
+        times = np.empty(n, dtype=np.int64)
+        for cid in ids:
+            key = self._key.get(int(cid))
+            if key is None:
+                continue
+            j, m = _gather(buf, rec, n, int(cid), out, times)
+            try:
+                objs = orjson.loads(out[:j].data)
+            except orjson.JSONDecodeError:
+                # not strict JSON (a NaN that json writes, or a body that is not JSON at all):
+                # message by message with the standard library, which says which one it is
+                rows = rec[rec[:, 3] == cid]
+                objs = [json.loads(raw[s + 22:e]) for s, e in zip(rows[:, 1], rows[:, 2])]
+            yield key, objs, times[:m].copy()
+
+
+@dataclass
+class LogData:
+    """A log's records: metadata, attachments and messages (dicts, in log order) per channel key.
+
+    ``complete`` is False when the file had no valid footer (the recorder was killed) and was
+    read up to its last complete record; ``error`` says where reading stopped. ``counts`` is
+    the number of messages per channel key; :func:`read_arrays` keeps only the messages of
+    the small channels, and ``counts`` still counts every one.
+    """
+
+    messages: dict
+    log_times: dict
+    metadata: dict
+    complete: bool
+    error: str = ""
+    #: attachments by name (bytes): :data:`recording.mcaplog.EFFECTS_ATTACHMENT` holds a run's realised effects
+    attachments: dict = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def effects(self) -> dict | None:
+        """The realised effects of the run, {column: list of float} per sample k
+        (:mod:`plant_sim.trace_file`'s columns), or None for a run without effects."""
+        data = self.attachments.get(EFFECTS_ATTACHMENT)
+        if data is None:
+            return None
+        rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
+        head = rows[0]
+        return {c: [float(r[j]) for r in rows[1:]] for j, c in enumerate(head)}
+
+    def lost_measurements(self) -> np.ndarray:
+        """Samples whose measurement the simulated network lost (none were sent), ascending."""
+        fx = self.effects
+        if not fx or "meas_lost" not in fx:
+            return np.zeros(0, dtype=np.int64)
+        return np.flatnonzero(np.asarray(fx["meas_lost"]) != 0.0)
+
+    @property
+    def config(self) -> dict | None:
+        md = self.metadata.get("dstr.config")
+        return json.loads(md["config"]) if md and "config" in md else None
+
+    @property
+    def run(self) -> dict:
+        out = {}
+        for k, v in self.metadata.get("dstr.run", {}).items():
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                out[k] = v  # plain strings (run id, clock) are stored as they are
+        return out
+
+
+def read_log(path) -> LogData:
+    """Read a log with every message as a dict; a file without a footer is recovered up to its
+    last complete record.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"log not found: {path}")
+    p = _Pass(path)
+    msgs: dict = {k: [] for k in TOPICS}
+    times: dict = {k: [] for k in TOPICS}
+    for key, objs, lt in p.batches():
+        msgs[key].extend(objs)
+        times[key].append(lt)
+    return LogData(msgs, {k: np.concatenate(v) if v else np.zeros(0, dtype=np.int64) for k, v in times.items()},
+                   p.metadata, p.complete, p.error, p.attachments, {k: len(v) for k, v in msgs.items()})
+
+
+@dataclass
+class LogArrays:
+    """Per-sample arrays of the gap-free prefix k = 0..n-1: the samples whose telemetry, and
+    measurement and actuation (or the simulated network's loss of the measurement), the log holds.
+
+    ``duplicates`` lists, per loop channel, the seqs logged more than once (one entry per extra
+    copy); ``missing`` the seqs absent up to the largest one logged (a measurement the network
+    lost was never sent, and neither was its actuation: not missing).
+    """
+
+    n: int
+    x: np.ndarray
+    u: np.ndarray
+    r: np.ndarray
+    xm: np.ndarray
+    theta: np.ndarray
+    #: (n,) True where the sample has a measurement, and an actuation
+    has_meas: np.ndarray
+    has_act: np.ndarray
+    #: timestamps [ns since the epoch; 0 where absent]: measurement sent, received by the
+    #: controller, actuation sent, logged (``log_time``), and the controller's step time [ns]
+    meas_send_ns: np.ndarray
+    meas_recv_ns: np.ndarray
+    act_send_ns: np.ndarray
+    act_log_ns: np.ndarray
+    step_ns: np.ndarray
+    duplicates: dict = field(default_factory=dict)
+    missing: dict = field(default_factory=dict)
+    #: (n,) True where the simulated network lost the measurement: nothing was measured or
+    #: sent (x is NaN, u is 0, has_meas and has_act are False there)
+    lost: np.ndarray | None = None
+
+
+#: Messages of one channel placed at once (:meth:`_Columns.take`).
+_BATCH = 1 << 14
+
+
+class _Columns:
+    """One loop channel's fields by seq, grown as seqs come: the first copy of a seq wins.
+
+    The float fields are the columns of one (capacity, nf) array and the integer fields (with
+    ``log_time`` for the actuations) of one (capacity, ni) array, in :data:`LOOP_FIELDS`'s
+    order, so that x, xm and theta are views of them, not copies."""
+
+    def __init__(self, key: str, capacity: int, log_time: bool) -> None:
+        self.key = key
+        spec = LOOP_FIELDS[key]
+        self.fnames = [f for f, dt in spec if dt == "f8"]
+        self.inames = [f for f, dt in spec if dt == "i8"]
+        self.log_time = log_time
+        self.cap = max(int(capacity), 1)
+        self.f = np.zeros((self.cap, len(self.fnames)))
+        self.i = np.zeros((self.cap, len(self.inames) + log_time), dtype=np.int64)
+        self.present = np.zeros(self.cap, dtype=bool)
+        self.dups: list = []
+        self.hi = -1
+        self._objs: list = []
+        self._times: list = []
+
+    def _grow(self, need: int) -> None:
+        cap = max(need, 2 * self.cap)
+
+        def grown(a):
+            b = np.zeros((cap,) + a.shape[1:], dtype=a.dtype)
+            b[:self.cap] = a
+            return b
+
+        self.f, self.i, self.present, self.cap = grown(self.f), grown(self.i), grown(self.present), cap
+
+    def take(self, objs: list, log_times: np.ndarray) -> None:
+        """Queue a chunk's messages; they are placed :data:`_BATCH` at a time (numpy's cost per
+        call is then small against the work), and at :meth:`flush`."""
+        self._objs.extend(objs)
+        self._times.append(log_times)
+        if len(self._objs) >= _BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._objs:
+            self.add(self._objs, np.concatenate(self._times))
+            self._objs, self._times = [], []
+
+    def add(self, objs: list, log_times: np.ndarray) -> None:
+        try:
+            seq = np.array([d["seq"] for d in objs], dtype=np.int64)
+            fv = [np.array([d[f] for d in objs], dtype=np.float64) for f in self.fnames]
+            iv = [np.array([d[f] for d in objs], dtype=np.int64) for f in self.inames]
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise LogFormatError(f"a {TOPICS[self.key]} message without a valid field ({type(exc).__name__}: "
+                                 f"{exc}): not a dstr log of this version") from None
+        if self.log_time:
+            iv.append(log_times)
+        if seq.size and seq.min() < 0:
+            raise LogFormatError(f"a {TOPICS[self.key]} message with seq {int(seq.min())}")
+        top = int(seq.max()) + 1 if seq.size else 0
+        if top > self.cap:
+            self._grow(top)
+        self.hi = max(self.hi, top - 1)
+        u, first = np.unique(seq, return_index=True)  # the first copy of each seq within the batch
+        if first.size < seq.size:
+            again = np.ones(seq.size, dtype=bool)
+            again[first] = False
+            self.dups.extend(seq[again].tolist())
+        new = ~self.present[u]
+        if not new.all():
+            self.dups.extend(u[~new].tolist())
+        at, src = u[new], first[new]
+        for j, v in enumerate(fv):
+            self.f[at, j] = v[src]
+        for j, v in enumerate(iv):
+            self.i[at, j] = v[src]
+        self.present[at] = True
+
+    def rows(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(floats, integers, present) of seqs 0..n-1 (views where the capacity reaches n)."""
+        if n > self.cap:
+            self._grow(n)
+        return self.f[:n], self.i[:n], self.present[:n]
+
+    def missing(self, excuse: np.ndarray | None = None) -> list:
+        miss = np.flatnonzero(~self.present[:self.hi + 1])
+        if excuse is not None and excuse.size and miss.size:
+            miss = miss[~np.isin(miss, excuse)]
+        return miss.tolist()
+
+
+#: channels whose messages :func:`read_arrays` keeps as dicts (few per run)
+_KEPT = ("end", "rejected")
+
+
+def read_arrays(path, capacity: int = 0) -> tuple[LogData, LogArrays, dict]:
+    """Read a log in one pass into the loop's per-sample arrays, keeping no loop message.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file.
+    capacity : int
+        Samples to allocate for at first; 0: the logged config's N + 2 (seqs 0..N + 1), or a
+        default for a run until stopped. The arrays grow past it.
+
+    Returns
+    -------
+    (LogData, LogArrays, dict)
+        The log's records, with the messages of ``/dstr/end`` and ``/dstr/rejected`` only (and
+        ``counts`` of every channel); the arrays; and the real-time plant's applied actuations
+        as columns ``{"t_meas", "latency_s"}`` (s), in log order.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"log not found: {path}")
+    p = _Pass(path)
+    cols: dict = {}
+    kept: dict = {k: [] for k in _KEPT}
+    counts = {k: 0 for k in TOPICS}
+    applied: dict = {"t_meas": [], "latency_s": []}
+    for key, objs, lt in p.batches():
+        counts[key] += len(objs)
+        if not cols:  # the run's config comes before the first message: its samples size the arrays
+            cap = capacity or _samples_of(p.metadata)
+            cols = {k: _Columns(k, cap, log_time=(k == "act")) for k in LOOP_FIELDS}
+        c = cols.get(key)
+        if c is not None:
+            c.take(objs, lt)
+        elif key in kept:
+            kept[key].extend(objs)
+        elif key == "applied":
+            applied["t_meas"].append(np.array([d["t_meas"] for d in objs], dtype=float))
+            applied["latency_s"].append(np.array([d["latency_s"] for d in objs], dtype=float))
+    if not cols:
+        cols = {k: _Columns(k, 1, log_time=(k == "act")) for k in LOOP_FIELDS}
+    for c in cols.values():
+        c.flush()
+    L = LogData(kept, {}, p.metadata, p.complete, p.error, p.attachments, counts)
+    app = {k: np.concatenate(v) if v else np.zeros(0) for k, v in applied.items()}
+    return L, _assemble(L, cols), app
+
+
+def _samples_of(metadata: dict) -> int:
+    """Seqs a log's loop channels may hold, from its ``dstr.config`` record: N + 2 for a finite
+    run (N + 1: the safe-state actuation after the last sample); a run until stopped, or a log
+    without a usable config, starts at 2^16 and grows."""
+    try:
+        sim = json.loads(metadata["dstr.config"]["config"])["simulation"]
+        n = float(sim["duration"]) / float(sim["h"])
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return 1 << 16
+    return int(round(n)) + 2 if np.isfinite(n) and 0 <= n < 1e9 else 1 << 16
+
+
+def _assemble(L: LogData, cols: dict) -> LogArrays:
+    """The gap-free prefix of the columns, as :class:`LogArrays` (views of them, mostly)."""
+    meas, act, tele = cols["meas"], cols["act"], cols["tele"]
+    lost_k = L.lost_measurements()
+    cap = max(meas.hi, act.hi, tele.hi, int(lost_k[-1]) if lost_k.size else -1) + 1
+    lost = np.zeros(cap, dtype=bool)
+    lost[lost_k] = True
+    mf, mi, mp = meas.rows(cap)
+    af, ai, ap = act.rows(cap)
+    tf, _, tp = tele.rows(cap)
+    ok = tp & ((mp & ap) | lost)
+    n = int(np.argmin(ok)) if not ok.all() else cap
+    lost = lost[:n]
+    has_m, has_a = mp[:n] & ~lost, ap[:n] & ~lost
+    x = mf[:n]
+    if not has_m.all():
+        x[~has_m] = np.nan  # no measurement, no state (absent rows hold zeros)
+    u = af[:n, 0]
+    # the fields of LOOP_FIELDS by position: meas (x1, x2 | send_ns), act (u | meas_recv_ns,
+    # step_ns, send_ns, log_time), tele (r, xm1, xm2, theta1, theta2, theta_r); an absent row is 0
+    return LogArrays(
+        n=n, x=x, u=u, r=tf[:n, 0], xm=tf[:n, 1:3], theta=tf[:n, 3:6], has_meas=has_m, has_act=has_a,
+        meas_send_ns=mi[:n, 0], meas_recv_ns=ai[:n, 0], act_send_ns=ai[:n, 2], act_log_ns=ai[:n, 3],
+        step_ns=ai[:n, 1],
+        duplicates={k: c.dups for k, c in cols.items()},
+        missing={"meas": meas.missing(lost_k), "act": act.missing(lost_k), "tele": tele.missing()},
+        lost=lost,
+    )
+
+
+def log_arrays(path) -> LogArrays:
+    """The loop's per-sample arrays of the log at ``path`` (:func:`read_arrays`)."""
+    return read_arrays(path)[1]

@@ -1,0 +1,175 @@
+"""The log reader (recording/logread.py): its per-sample arrays equal the logged messages, first copy
+wins, on every compression, across chunk boundaries, with duplicates, gaps and torn tails; every
+float comes back bit for bit."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from bus.codec import Actuation, End, Measurement, Telemetry
+from recording.logread import LOOP_FIELDS, read_arrays, read_log
+from recording.mcaplog import TOPICS, LogWriter
+from recording.recorder import frame_json
+
+H = 0.001
+
+
+def _floats(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Finite float64 of every kind: random bit patterns (every exponent), subnormals, -0.0,
+    the extremes, and ordinary values."""
+    bits = rng.integers(0, 2**63, size=n, dtype=np.int64).view(np.float64).copy()
+    bits[~np.isfinite(bits)] = 1.5
+    bits *= np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    special = np.array([0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308,
+                        -1.7976931348623157e308, 0.1, 1.0 / 3.0, 1e-300, 123456789.123456789])
+    bits[: special.size] = special
+    return bits
+
+
+def _write(path, n: int, compression: str, extra=(), skip=(), seed: int = 0) -> dict:
+    """A log of samples 0..n-1 as the recorder writes one (small chunks: many boundaries), with
+    ``extra`` frames appended after sample k (``(k, frame)``) and ``skip`` frames left out
+    (``(key, k)``). Returns the frames written, by channel, in order."""
+    rng = np.random.default_rng(seed)
+    f = _floats(rng, 12 * n).reshape(n, 12).tolist()  # Python floats, as the decoder gives the recorder
+    ints = rng.integers(0, 2**63 - 1, size=(n, 4), dtype=np.int64).tolist()
+    written: dict = {"meas": [], "act": [], "tele": []}
+    extra_at: dict = {}
+    for k, frame in extra:
+        extra_at.setdefault(k, []).append(frame)
+    with LogWriter(path, chunk_size=2048, compression=compression, attachments=False) as w:
+        w.metadata("dstr.config", {"config": json.dumps({"simulation": {"h": H, "duration": (n - 1) * H}})})
+        for k in range(n):
+            a, b = int(ints[k][0]), int(ints[k][1])
+            frames = [Measurement(k, a, 1, k * H, f[k][0], f[k][1], f[k][2]),
+                      Actuation(k, b, 1, k * H, f[k][3], int(ints[k][2]), int(ints[k][3]) % 10**9),
+                      Telemetry(k, a, 1, f[k][4], f[k][5], f[k][6], f[k][7], f[k][8], f[k][9])]
+            for fr in frames + extra_at.get(k, []):
+                key, body = frame_json(fr, H)
+                if (key, fr.seq) in skip and fr in frames:
+                    continue
+                w.write_json(key, body, 1000 + k, fr.send_ns, fr.seq)
+                written[key].append(json.loads(body))
+        key, body = frame_json(End(n, 0, 1, 0), H)
+        w.write_json(key, body, 0, 0, n)
+    return written
+
+
+def _expected(written: dict, lost=frozenset()) -> tuple[int, dict]:
+    """The prefix length and the first copy of each seq per channel, from the messages."""
+    first = {key: {} for key in written}
+    for key, ms in written.items():
+        for m in ms:
+            first[key].setdefault(m["seq"], m)
+    n = 0
+    while n in first["tele"] and ((n in first["meas"] and n in first["act"]) or n in lost):
+        n += 1
+    return n, first
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd", "lz4"])
+def test_the_arrays_are_the_first_copy_of_every_logged_sample_bit_for_bit(tmp_path, compression):
+    """600 samples of random floats (every exponent, subnormals, -0.0, the extremes) and 63-bit
+    integers in 2 KiB chunks, with two later copies of measurement 5 and one of telemetry 3
+    carrying other values: the arrays hold the first copies, ``==`` to the logged ones, and the
+    duplicates are counted."""
+    n = 600
+    later = [(9, Measurement(5, 7, 1, 0.005, 9.0, 9.0, 9.0)), (300, Measurement(5, 8, 1, 0.005, 8.0, 8.0, 8.0)),
+             (4, Telemetry(3, 1, 1, 7.0, 7.0, 7.0, 7.0, 7.0, 7.0))]
+    written = _write(tmp_path / "a.mcap", n, compression, extra=later)
+    L, a, applied = read_arrays(tmp_path / "a.mcap")
+    m, first = _expected(written)
+    assert L.complete and not L.error and a.n == m == n
+    assert L.counts["meas"] == n + 2 and L.counts["tele"] == n + 1 and L.counts["end"] == 1
+    assert sorted(a.duplicates["meas"]) == [5, 5] and a.duplicates["tele"] == [3] and a.duplicates["act"] == []
+    assert not any(a.missing.values())
+    k = np.arange(n)
+    fm, fa, ft = first["meas"], first["act"], first["tele"]
+    for name, col in (("x1", a.x[:, 0]), ("x2", a.x[:, 1]), ("send_ns", a.meas_send_ns)):
+        assert col.tolist() == [fm[i][name] for i in k], name
+    for name, col in (("u", a.u), ("meas_recv_ns", a.meas_recv_ns), ("step_ns", a.step_ns),
+                      ("send_ns", a.act_send_ns)):
+        assert col.tolist() == [fa[i][name] for i in k], name
+    for j, name in enumerate(("r", "xm1", "xm2", "theta1", "theta2", "theta_r")):
+        col = np.column_stack([a.r, a.xm, a.theta])[:, j]
+        assert col.tolist() == [ft[i][name] for i in k], name
+    # bit for bit, -0.0 included: the same bytes as the floats that were written
+    x1 = np.array([fm[i]["x1"] for i in k])
+    assert a.x[:, 0].tobytes() == x1.tobytes()
+    assert a.act_log_ns.tolist() == [1000 + i for i in k]
+    assert set(LOOP_FIELDS) == {"meas", "act", "tele"} and applied["t_meas"].size == 0
+    # the reader that keeps every message reads the same messages, in order
+    D = read_log(tmp_path / "a.mcap")
+    assert D.messages["meas"] == written["meas"] and D.messages["tele"] == written["tele"]
+    assert D.log_times["act"].tolist() == [1000 + i for i in k]
+
+
+def test_a_gap_ends_the_prefix_and_is_listed_as_missing(tmp_path):
+    """Actuation 40 and telemetry 100 never logged: the arrays stop at sample 40, and each
+    channel lists what it misses."""
+    written = _write(tmp_path / "g.mcap", 200, "zstd", skip={("act", 40), ("tele", 100)})
+    _, a, _ = read_arrays(tmp_path / "g.mcap")
+    m, _ = _expected(written)
+    assert a.n == m == 40 and a.x.shape == (40, 2) and a.theta.shape == (40, 3)
+    assert a.missing == {"meas": [], "act": [40], "tele": [100]}
+    assert a.has_meas.all() and a.has_act.all() and not a.lost.any()
+
+
+def test_a_torn_tail_keeps_every_complete_chunk(tmp_path):
+    """The file cut in the middle of its data (a SIGKILL): no footer, an error that says where
+    reading stopped, and the arrays are the samples of the complete chunks before the cut."""
+    path = tmp_path / "t.mcap"
+    _write(path, 2000, "zstd")
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    L, a, _ = read_arrays(cut)
+    D = read_log(cut)
+    assert not L.complete and "past the end of the file" in L.error, L.error
+    assert 0 < a.n < 2000
+    m, _ = _expected({k: D.messages[k] for k in ("meas", "act", "tele")})
+    assert a.n == m and a.x.tolist() == [[d["x1"], d["x2"]] for d in D.messages["meas"][:m]]
+
+
+def test_a_body_that_is_not_strict_json_is_read_by_the_standard_library(tmp_path):
+    """A NaN, which Python's json writes and strict JSON has no word for, is read as NaN."""
+    path = tmp_path / "nan.mcap"
+    with LogWriter(path, attachments=False) as w:
+        w.write("meas", {"seq": 0, "t": 0.0, "x1": math.nan, "x2": 1.0, "u_applied": 0.0, "send_ns": 1}, 0, 0, 0)
+    D = read_log(path)
+    assert D.complete and math.isnan(D.messages["meas"][0]["x1"]) and D.messages["meas"][0]["x2"] == 1.0
+
+
+def test_messages_outside_chunks_are_read(tmp_path):
+    """An MCAP file without chunks (another writer's choice) is read the same way."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        cid = w.register_channel(TOPICS["end"], "json", sid)
+        w.add_message(cid, log_time=5, data=b'{"seq": 3, "status": 0, "send_ns": 9}', publish_time=5)
+        w.finish()
+    D = read_log(path)
+    assert D.complete and D.messages["end"] == [{"seq": 3, "status": 0, "send_ns": 9}]
+    assert D.log_times["end"].tolist() == [5]
+
+
+def test_a_corrupt_record_length_stops_reading_with_a_reason(tmp_path):
+    """A record whose length field is corrupt (past the file's end) stops the pass there; what came
+    before is kept, and the error names the byte."""
+    path = tmp_path / "c.mcap"
+    _write(path, 50, "none")
+    data = bytearray(path.read_bytes())
+    # the first record after the magic is the header: give it an absurd length
+    data[9:17] = struct.pack("<Q", 1 << 40)
+    path.write_bytes(bytes(data))
+    L, a, _ = read_arrays(path)
+    assert not L.complete and a.n == 0 and "byte 8" in L.error, L.error
