@@ -38,6 +38,10 @@ _MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
 # MCAP opcodes (the specification's; mcap.opcode.Opcode has the same values)
 _CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA, _FOOTER = 0x04, 0x05, 0x06, 0x09, 0x0C, 0x02
+_READ = frozenset({_CHANNEL, _MESSAGE, _ATTACHMENT, _METADATA, _FOOTER})  # besides chunks
+#: Decompressed chunks split into messages together [bytes]: numpy's and orjson's cost per call
+#: is then small against the work (a log's chunks are 32 KiB by default).
+_RUN_BYTES = 1 << 20
 #: Largest record a reader accepts [bytes]: a corrupt length field must not make it allocate gigabytes.
 RECORD_SIZE_LIMIT = 1 << 28
 
@@ -56,34 +60,37 @@ class LogFormatError(ValueError):
 
 
 @njit(cache=True, nogil=True)
-def _index_chunk(buf, rec):
-    """Records of a decompressed chunk: rows (opcode, content start, content end, channel id,
-    log_time) of ``rec``; channel id -1 for a record that is not a message. Returns how many
-    (a record that runs past the end stops the scan: the chunk is torn)."""
-    off = 0
+def _index_chunk(buf, bounds, rec):
+    """Records of decompressed chunks laid end to end in ``buf`` (chunk i spans
+    ``bounds[i, 0]:bounds[i, 1]``): rows (opcode, content start, content end, channel id,
+    log_time) of ``rec``, channel id -1 for a record that is not a message. Returns how many.
+    A record that runs past its chunk's end ends that chunk's scan (the chunk is torn); the
+    next chunk is scanned from its own start."""
     n = 0
-    size = buf.shape[0]
-    while off + 9 <= size and n < rec.shape[0]:
-        ln = np.int64(0)
-        for i in range(8):
-            ln |= np.int64(buf[off + 1 + i]) << (8 * i)
-        s = off + 9
-        if ln < 0 or ln > size - s:
-            break
-        e = s + ln
-        op = buf[off]
-        rec[n, 0] = op
-        rec[n, 1] = s
-        rec[n, 2] = e
-        rec[n, 3] = -1
-        if op == 5 and ln >= 22:  # Message: channel_id u16, sequence u32, log_time u64, publish_time u64, data
-            rec[n, 3] = np.int64(buf[s]) | (np.int64(buf[s + 1]) << 8)
-            lt = np.int64(0)
+    for c in range(bounds.shape[0]):
+        off = bounds[c, 0]
+        size = bounds[c, 1]
+        while off + 9 <= size and n < rec.shape[0]:
+            ln = np.int64(0)
             for i in range(8):
-                lt |= np.int64(buf[s + 6 + i]) << (8 * i)
-            rec[n, 4] = lt
-        n += 1
-        off = e
+                ln |= np.int64(buf[off + 1 + i]) << (8 * i)
+            s = off + 9
+            if ln < 0 or ln > size - s:
+                break
+            e = s + ln
+            op = buf[off]
+            rec[n, 0] = op
+            rec[n, 1] = s
+            rec[n, 2] = e
+            rec[n, 3] = -1
+            if op == 5 and ln >= 22:  # Message: channel_id u16, sequence u32, log_time u64, publish_time u64, data
+                rec[n, 3] = np.int64(buf[s]) | (np.int64(buf[s + 1]) << 8)
+                lt = np.int64(0)
+                for i in range(8):
+                    lt |= np.int64(buf[s + 6 + i]) << (8 * i)
+                rec[n, 4] = lt
+            n += 1
+            off = e
     return n
 
 
@@ -137,6 +144,8 @@ class _Pass:
             if f.read(8) != _MAGIC:
                 raise LogFormatError("not an MCAP file (no MCAP magic at its start)")
             pos = 8
+            run: list = []  # decompressed chunks not yet split into messages
+            run_bytes = 0
             try:
                 while True:
                     head = f.read(9)
@@ -151,8 +160,19 @@ class _Pass:
                                        f"{RECORD_SIZE_LIMIT} (corrupt)")
                     pos += 9 + ln
                     if op == _CHUNK:
-                        yield from self._chunk(Chunk.read(stream(f.read(ln))))
-                    elif op == _CHANNEL:
+                        run.append(self._decompress(Chunk.read(stream(f.read(ln)))))
+                        run_bytes += len(run[-1])
+                        if run_bytes >= _RUN_BYTES:
+                            yield from self._chunks(run)
+                            run, run_bytes = [], 0
+                        continue
+                    if op not in _READ:  # header, schemas, the index and summary records: not needed
+                        f.seek(ln, 1)
+                        continue
+                    if run:  # what follows a chunk comes after its messages
+                        yield from self._chunks(run)
+                        run, run_bytes = [], 0
+                    if op == _CHANNEL:
                         self._channel(Channel.read(stream(f.read(ln))))
                     elif op == _MESSAGE:
                         m = Message.read(stream(f.read(ln)), ln)
@@ -168,37 +188,43 @@ class _Pass:
                     elif op == _FOOTER:
                         self.complete = True
                         return
-                    else:  # header, schemas, the index and summary records: not needed
-                        f.seek(ln, 1)
             except LogFormatError:
                 raise
             except Exception as exc:  # a truncated or torn tail: everything read so far is kept
                 self.error = f"{type(exc).__name__}: {exc}"
+                yield from self._chunks(run)
 
     def _channel(self, ch) -> None:
         self._key[ch.id] = self._topic_key.get(ch.topic)
 
-    def _chunk(self, chunk):
+    def _decompress(self, chunk) -> bytes:
+        if chunk.compression == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        if chunk.compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(chunk.data)
+        if chunk.compression == "":
+            return chunk.data
+        raise LogFormatError(f"a chunk compressed with {chunk.compression!r}, which dstr does not read (zstd, lz4 "
+                             "or none)")
+
+    def _chunks(self, run: list):
+        """The messages of consecutive decompressed chunks, as one batch per channel."""
         import orjson
         from mcap.data_stream import ReadDataStream
         from mcap.records import Channel
 
-        if chunk.compression == "zstd":
-            import zstandard
-
-            raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-        elif chunk.compression == "lz4":
-            import lz4.frame
-
-            raw = lz4.frame.decompress(chunk.data)
-        elif chunk.compression == "":
-            raw = chunk.data
-        else:
-            raise LogFormatError(f"a chunk compressed with {chunk.compression!r}, which dstr does "
-                                 "not read (zstd, lz4 or none)")
+        if not run:
+            return
+        raw = run[0] if len(run) == 1 else b"".join(run)
+        ends = np.cumsum([len(r) for r in run], dtype=np.int64)
+        bounds = np.stack([ends - [len(r) for r in run], ends], axis=1)
         buf = np.frombuffer(raw, dtype=np.uint8)
         rec = np.empty((buf.shape[0] // 9 + 1, 5), dtype=np.int64)
-        n = _index_chunk(buf, rec)
+        n = _index_chunk(buf, bounds, rec)
         rec = rec[:n]
         for r in np.flatnonzero(rec[:, 0] == _CHANNEL):  # channels are registered inside the first chunk
             self._channel(Channel.read(ReadDataStream(io.BytesIO(raw[rec[r, 1]:rec[r, 2]]))))

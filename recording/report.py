@@ -12,7 +12,7 @@ from study.metrics import closed_loop_metrics
 from study.system import build_system
 
 __all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
-           "PLOT_COLUMNS", "END_STATUS_NAMES"]
+           "PLOT_COLUMNS", "END_STATUS_NAMES", "CSV_BLOCK"]
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -175,15 +175,23 @@ def _count(items) -> dict:
     return out
 
 
+#: Rows of the CSV formatted at once (memory: that many rows, whatever the log's length).
+CSV_BLOCK = 1 << 16
+
+
 def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
-    """The seed's CSV format from a log."""
+    """The seed's CSV format from a log, every sample, written :data:`CSV_BLOCK` rows at a time."""
     from study.continuous import CSV_HEADER
 
-    t = np.arange(a.n) * sys_.h
-    e = a.x - a.xm
-    vdot = -np.einsum("ni,ij,nj->n", e, sys_.design.Q, e)
-    cols = np.column_stack([t, a.r, a.x, a.xm, e, a.theta, a.u, V, vdot])
-    np.savetxt(path, cols, delimiter=",", header=CSV_HEADER, comments="", fmt="%.17g")
+    with open(path, "w") as f:
+        f.write(CSV_HEADER + "\n")
+        for k0 in range(0, a.n, CSV_BLOCK):
+            sl = slice(k0, min(a.n, k0 + CSV_BLOCK))
+            t = np.arange(sl.start, sl.stop) * sys_.h
+            e = a.x[sl] - a.xm[sl]
+            vdot = -np.einsum("ni,ij,nj->n", e, sys_.design.Q, e)
+            cols = np.column_stack([t, a.r[sl], a.x[sl], a.xm[sl], e, a.theta[sl], a.u[sl], V[sl], vdot])
+            np.savetxt(f, cols, delimiter=",", fmt="%.17g")
 
 
 #: Columns a time-series plot of the report draws at most: above this many samples per series,

@@ -173,3 +173,18 @@ def test_a_corrupt_record_length_stops_reading_with_a_reason(tmp_path):
     path.write_bytes(bytes(data))
     L, a, _ = read_arrays(path)
     assert not L.complete and a.n == 0 and "byte 8" in L.error, L.error
+
+
+def test_the_report_csv_is_the_same_whatever_its_block(tmp_path, monkeypatch, seed_sys):
+    """dstr report --csv formats CSV_BLOCK rows at a time: blocks of 7 rows give the same bytes as
+    one block, every row present."""
+    from recording import report
+
+    _write(tmp_path / "c.mcap", 50, "zstd")
+    _, a, _ = read_arrays(tmp_path / "c.mcap")
+    V = np.linspace(0.0, 1.0, a.n)
+    report.write_csv(tmp_path / "one.csv", seed_sys, a, V)
+    monkeypatch.setattr(report, "CSV_BLOCK", 7)
+    report.write_csv(tmp_path / "blocks.csv", seed_sys, a, V)
+    one = (tmp_path / "one.csv").read_bytes()
+    assert one == (tmp_path / "blocks.csv").read_bytes() and one.count(b"\n") == 51

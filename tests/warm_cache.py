@@ -69,8 +69,8 @@ def warm(part: str) -> None:
     from study.continuous import simulate_continuous
 
     # the log reader's chunk scan (dstr report, dstr replay)
-    buf, rec = np.zeros(9, dtype=np.uint8), np.zeros((2, 5), dtype=np.int64)
-    _gather(buf, rec, _index_chunk(buf, rec), 1, np.zeros(16, dtype=np.uint8), np.zeros(2, dtype=np.int64))
+    buf, rec, bounds = np.zeros(9, dtype=np.uint8), np.zeros((2, 5), dtype=np.int64), np.array([[0, 9]])
+    _gather(buf, rec, _index_chunk(buf, bounds, rec), 1, np.zeros(16, dtype=np.uint8), np.zeros(2, dtype=np.int64))
 
     ref = simulate_continuous(sys_, duration=0.05, dt=0.001)
     run_single(sys_, duration=0.05, eref=np.ascontiguousarray(ref.e))
