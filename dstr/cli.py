@@ -127,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--plots", default=None)
     rp.add_argument("--latency-trace", default=None, metavar="OUT.csv",
                     help="write a real-time run's measured sensor-to-actuator latencies as a jitter trace")
+    rp.add_argument("--foxglove-layout", default=None, metavar="OUT.json",
+                    help="write a Foxglove layout for this log's config (docs/logging.md)")
     rp.add_argument("--json", action="store_true")
 
     rl = sub.add_parser("replay", help="replay an MCAP log through a fresh controller, bit for bit")

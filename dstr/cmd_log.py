@@ -95,6 +95,15 @@ def cmd_report(args: argparse.Namespace) -> int:
             raise ConfigError(f"--latency-trace: cannot write {args.latency_trace!r}: {exc.strerror}") from None
         summary["latency_trace"] = {"path": args.latency_trace, "samples": len(cols["jitter_s"]),
                                     "act_lost": int(sum(cols["act_lost"]))}
+    if getattr(args, "foxglove_layout", None):
+        from recording.foxglove import layout_json
+
+        try:
+            with open(args.foxglove_layout, "w") as f:
+                f.write(layout_json(sys_, summary["run"].get("run_id") or args.log))
+        except OSError as exc:
+            raise ConfigError(f"--foxglove-layout: cannot write {args.foxglove_layout!r}: {exc.strerror}") from None
+        summary["foxglove_layout"] = args.foxglove_layout
     if args.plots and a.n:
         summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), summary["run"].get("run_id") or args.log)
     emit(summary, args.json, lambda: report_text(summary))

@@ -140,7 +140,8 @@ def test_peer_sigkill_is_detected_and_the_survivor_goes_safe(seed_cfg, tmp_path,
     side = o.controller if survivor == "controller" else o.plant
     assert "kill_ns" in box, ("the kill never happened", box.get("error"), o.status, o.exits, o.messages)
     assert o.status == "peer_lost", (o.status, o.exits, o.messages)
-    assert o.exits[victim] == -signal.SIGKILL and o.exits[survivor] == 1 and o.exits["record"] == 0, (o.exits, o.messages)
+    assert o.exits[victim] == -signal.SIGKILL and o.exits[survivor] == 1 and o.exits["record"] == 0, (
+        f"{o.exits}: {o.messages}")  # a string: pytest prints it whole (the recorder's stacks, if it was killed)
     assert o.first_failure == victim
     assert f"{victim} process killed by SIGKILL" in o.messages[victim]
     lost = "lost the plant simulator" if victim == "plant" else "lost the controller"
