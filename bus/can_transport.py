@@ -29,7 +29,6 @@ there an endpoint does not hear itself.
 
 from __future__ import annotations
 
-import collections
 import socket
 import time
 
@@ -127,26 +126,16 @@ class CanTransport(Transport):
     wait : {"block", "park", "spin"}
         "spin" polls the socket with a zero timeout; "park" is "block" (the reader already
         sleeps in the socket itself: no thread of ours on the delivery path).
-    take_period_s : float
-        0 (the loop's processes): a receive wakes for each frame. > 0 (the recorder): a receive
-        that finds nothing taken sleeps this long [s] between takes, and each take reads every
-        frame the socket holds. The process then wakes once a period, not once a frame (on a VM
-        a wake-up is most of a frame's cost), and frames wait in the kernel's socket buffer.
-        ``recv_ns`` is then the kernel's receive timestamp (``SO_TIMESTAMPNS``, which python-can
-        turns into float seconds: a resolution of about 0.25 µs at today's epoch), not the time
-        of the take.
     """
 
     CAN_SPIN = True
 
     def __init__(self, settings: CanSettings, run_id: str,
-                 subscribe: frozenset[Channel], wait: str = "block", take_period_s: float = 0.0) -> None:
+                 subscribe: frozenset[Channel], wait: str = "block") -> None:
         super().__init__(run_id, subscribe, wait)
         self.settings = settings
         self._ids = frozenset(CAN_ID_BY_CHANNEL[c] for c in self.subscribe)
         self._bus: can.BusABC | None = None
-        self._take_s = float(take_period_s)
-        self._taken: collections.deque = collections.deque()
 
     def _open(self) -> None:
         kwargs = bus_kwargs(self.settings)
@@ -175,8 +164,6 @@ class CanTransport(Transport):
             raise TransportError(f"CAN send on {channel.value} failed: {exc}") from exc
 
     def _recv(self, timeout: float) -> Received | None:
-        if self._take_s > 0.0:
-            return self._recv_taken(timeout)
         bus, ids = self._bus, self._ids
         deadline = time.monotonic() + timeout
         remaining = timeout
@@ -193,33 +180,3 @@ class CanTransport(Transport):
             # Not ours (e.g. our own frame): keep reading within the budget;
             # at 0 s left this still drains frames already queued.
             remaining = max(0.0, deadline - time.monotonic())
-
-    def _recv_taken(self, timeout: float) -> Received | None:
-        """``take_period_s`` > 0: the next frame taken, taking every queued frame at most once a
-        period, and sleeping between takes."""
-        taken = self._taken
-        deadline = time.monotonic() + timeout
-        while True:
-            if taken:
-                return taken.popleft()
-            self._take()
-            if taken:
-                return taken.popleft()
-            now = time.monotonic()
-            if now >= deadline:
-                return None
-            time.sleep(min(self._take_s, deadline - now))
-
-    def _take(self) -> None:
-        bus, ids, taken = self._bus, self._ids, self._taken
-        while True:
-            try:
-                msg = bus.recv(0.0)
-            except can.CanError as exc:
-                raise TransportError(f"CAN receive failed: {exc}") from exc
-            if msg is None:
-                return
-            if msg.arbitration_id in ids and not msg.is_extended_id:
-                ts = msg.timestamp
-                taken.append(Received(CHANNEL_BY_CAN_ID[msg.arbitration_id], bytes(msg.data),
-                                      int(round(ts * 1e9)) if ts else time.time_ns()))

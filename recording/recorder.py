@@ -148,14 +148,13 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         w.metadata("dstr.versions", versions())
         if effects:
             w.attachment(EFFECTS_ATTACHMENT, "text/csv", Path(effects).read_bytes())
-        from bus.settings import CanSettings, ZenohSettings
+        from bus.settings import ZenohSettings
 
         cap = int(os.environ.get(QUEUE_FRAMES_ENV, "0") or 0) or RECORDER_QUEUE_FRAMES
         # a recorder takes the loop's three frames a period: a deeper preallocated ring (4 MiB,
         # 22 s of 1 kHz) keeps a backlog out of its memory's high-water mark
         backend = ({"queue_frames": cap, "ring_frames": RECORDER_RING_FRAMES, "take_period_s": RECORDER_TAKE_S}
-                   if isinstance(settings, ZenohSettings) else
-                   {"take_period_s": RECORDER_TAKE_S} if isinstance(settings, CanSettings) else {})
+                   if isinstance(settings, ZenohSettings) else {})
         with open_transport(settings, run_id, subscribe, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread only, after the transport's own threads have started: they
@@ -412,10 +411,9 @@ def _lower_priority() -> None:
 RECORDER_QUEUE_FRAMES = 1 << 20
 #: Zenoh: the recorder's preallocated receive slots [frames] (bus.zenoh_transport.RING_FRAMES)
 RECORDER_RING_FRAMES = 1 << 16
-#: How often the recorder's transport takes the frames that have come in, in one batch [s]
-#: (``take_period_s`` of bus.zenoh_transport and bus.can_transport): no thread wakes per frame,
-#: which on a VM is most of the cost of receiving one. Over Zenoh ``log_time`` is when a frame
-#: was taken, this much late at most; over CAN it is the kernel's receive timestamp.
+#: Zenoh: how often the recorder's transport takes the frames that have come in, in one batch
+#: [s] (bus.zenoh_transport, ``take_period_s``): no thread wakes per frame, which on a VM is
+#: most of the cost of receiving one; ``log_time`` is when a frame was taken, this much late at most.
 RECORDER_TAKE_S = 0.005
 #: Fault injection for tests: a smaller bound on the Zenoh receive queue [frames].
 QUEUE_FRAMES_ENV = "DSTR_FAULT_RECORDER_QUEUE_FRAMES"
