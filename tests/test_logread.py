@@ -188,3 +188,17 @@ def test_the_report_csv_is_the_same_whatever_its_block(tmp_path, monkeypatch, se
     report.write_csv(tmp_path / "blocks.csv", seed_sys, a, V)
     one = (tmp_path / "one.csv").read_bytes()
     assert one == (tmp_path / "blocks.csv").read_bytes() and one.count(b"\n") == 51
+
+
+def test_log_size_bench_accounts_for_every_byte(tmp_path, capsys):
+    """bench/log_size.py: the records it sums by type, and the two magics, are the whole file."""
+    from bench.log_size import main, record_sizes
+
+    path = tmp_path / "s.mcap"
+    _write(path, 300, "zstd")
+    sizes, chunks, t0, t1 = record_sizes(path)
+    assert sum(sizes.values()) + 16 == path.stat().st_size
+    assert sizes["chunk"] > 0 and sizes["message_index"] > 0 and chunks and (t0, t1) == (0, 1299)  # END at 0
+    assert main([str(path), "--json", "--levels", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["bytes"] == path.stat().st_size and 0 < out["zstd_ratio_by_level"]["3"] < 1
