@@ -163,15 +163,15 @@ class _Pass:
                         run.append(self._decompress(Chunk.read(stream(f.read(ln)))))
                         run_bytes += len(run[-1])
                         if run_bytes >= _RUN_BYTES:
-                            yield from self._chunks(run)
-                            run, run_bytes = [], 0
+                            todo, run, run_bytes = run, [], 0  # taken before the split: a failure is not retried
+                            yield from self._chunks(todo)
                         continue
                     if op not in _READ:  # header, schemas, the index and summary records: not needed
                         f.seek(ln, 1)
                         continue
                     if run:  # what follows a chunk comes after its messages
-                        yield from self._chunks(run)
-                        run, run_bytes = [], 0
+                        todo, run, run_bytes = run, [], 0
+                        yield from self._chunks(todo)
                     if op == _CHANNEL:
                         self._channel(Channel.read(stream(f.read(ln))))
                     elif op == _MESSAGE:
@@ -192,7 +192,10 @@ class _Pass:
                 raise
             except Exception as exc:  # a truncated or torn tail: everything read so far is kept
                 self.error = f"{type(exc).__name__}: {exc}"
-                yield from self._chunks(run)
+                try:
+                    yield from self._chunks(run)  # the complete chunks before the failure
+                except Exception as exc2:
+                    self.error += f"; then {type(exc2).__name__}: {exc2}"
 
     def _channel(self, ch) -> None:
         self._key[ch.id] = self._topic_key.get(ch.topic)
@@ -242,9 +245,17 @@ class _Pass:
                 objs = orjson.loads(out[:j].data)
             except orjson.JSONDecodeError:
                 # not strict JSON (a NaN that json writes, or a body that is not JSON at all):
-                # message by message with the standard library, which says which one it is
+                # message by message with the standard library; a body it cannot read either
+                # ends the pass there, after the messages before it
                 rows = rec[rec[:, 3] == cid]
-                objs = [json.loads(raw[s + 22:e]) for s, e in zip(rows[:, 1], rows[:, 2])]
+                objs = []
+                for s, e in zip(rows[:, 1], rows[:, 2]):
+                    try:
+                        objs.append(json.loads(raw[s + 22:e]))
+                    except ValueError:
+                        if objs:
+                            yield key, objs, times[:len(objs)].copy()
+                        raise
             yield key, objs, times[:m].copy()
 
 

@@ -202,3 +202,17 @@ def test_log_size_bench_accounts_for_every_byte(tmp_path, capsys):
     assert main([str(path), "--json", "--levels", "3"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["bytes"] == path.stat().st_size and 0 < out["zstd_ratio_by_level"]["3"] < 1
+
+
+def test_a_body_that_is_not_json_stops_reading_there_with_a_reason(tmp_path):
+    """A message whose body is not JSON at all: reading stops there with an error that says so,
+    and every message before it is kept, once."""
+    path = tmp_path / "bad.mcap"
+    with LogWriter(path, chunk_size=1024, attachments=False) as w:
+        for k in range(200):
+            key, body = frame_json(End(k, 0, 1, 0), H)
+            w.write_json("end", body if k != 150 else b"{not json", k, k, k)
+    D = read_log(path)
+    assert not D.complete and "JSONDecodeError" in D.error, D.error
+    seqs = [m["seq"] for m in D.messages["end"]]
+    assert seqs == list(range(150)), seqs[-5:]
