@@ -32,7 +32,7 @@ from numba import njit
 from recording.mcaplog import EFFECTS_ATTACHMENT, TOPICS
 
 __all__ = ["LogData", "LogArrays", "LogFormatError", "read_log", "read_arrays", "log_arrays", "LOOP_FIELDS",
-           "RECORD_SIZE_LIMIT"]
+           "RECORD_SIZE_LIMIT", "MAX_SEQ_JUMP"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
@@ -367,6 +367,10 @@ class LogArrays:
     lost: np.ndarray | None = None
 
 
+#: Largest step [samples] a loop channel's seq may take past the largest one before it: a run's
+#: seqs come in order, and the columns are sized by the largest seq, so a corrupt one far ahead
+#: is refused as bad input rather than allocated for (2^24: 4.7 hours at 1 kHz).
+MAX_SEQ_JUMP = 1 << 24
 #: Messages of one channel placed at once (:meth:`_Columns.take`).
 _BATCH = 1 << 14
 
@@ -429,6 +433,10 @@ class _Columns:
         if seq.size and seq.min() < 0:
             raise LogFormatError(f"a {TOPICS[self.key]} message with seq {int(seq.min())}")
         top = int(seq.max()) + 1 if seq.size else 0
+        if top - (self.hi + 1) > MAX_SEQ_JUMP:
+            raise LogFormatError(f"a {TOPICS[self.key]} message with seq {top - 1}, {top - 1 - self.hi:,} past the "
+                                 f"largest before it ({self.hi}): not the sequence of a run (at most "
+                                 f"{MAX_SEQ_JUMP:,} ahead)")
         if top > self.cap:
             self._grow(top)
         self.hi = max(self.hi, top - 1)

@@ -216,3 +216,18 @@ def test_a_body_that_is_not_json_stops_reading_there_with_a_reason(tmp_path):
     assert not D.complete and "JSONDecodeError" in D.error, D.error
     seqs = [m["seq"] for m in D.messages["end"]]
     assert seqs == list(range(150)), seqs[-5:]
+
+
+def test_a_seq_far_past_the_run_is_bad_input_not_an_allocation(tmp_path):
+    """A measurement whose seq lies 2^24 + 1 samples past every other one (a corrupt body) is refused
+    with an error that names it; dstr report says so in one line, exit 2."""
+    from recording.logread import MAX_SEQ_JUMP, LogFormatError
+    from tests.conftest import dstr_main
+
+    path = tmp_path / "far.mcap"
+    far = MAX_SEQ_JUMP + 10
+    _write(path, 10, "zstd", extra=[(9, Measurement(far, 1, 1, 0.0, 0.0, 0.0, 0.0))])
+    with pytest.raises(LogFormatError, match=f"seq {far}"):
+        read_arrays(path)
+    p = dstr_main("report", str(path))
+    assert p.returncode == 2 and f"seq {far}" in p.stderr and "Traceback" not in p.stderr, p.stderr
