@@ -34,9 +34,10 @@ def record_sizes(path: Path) -> tuple[Counter, list[bytes], int, int]:
     """(bytes by record type, the chunks' decompressed records, first and last log_time [ns])."""
     import io
 
-    import zstandard
     from mcap.data_stream import ReadDataStream
     from mcap.records import Chunk
+
+    from recording.logread import decompress_chunk
 
     sizes: Counter = Counter()
     chunks: list[bytes] = []
@@ -50,14 +51,7 @@ def record_sizes(path: Path) -> tuple[Counter, list[bytes], int, int]:
                 c = Chunk.read(ReadDataStream(io.BytesIO(f.read(ln))))
                 t0 = c.message_start_time if not t0 else min(t0, c.message_start_time)
                 t1 = max(t1, c.message_end_time)
-                if c.compression == "zstd":
-                    chunks.append(zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size))
-                elif c.compression == "lz4":
-                    import lz4.frame
-
-                    chunks.append(lz4.frame.decompress(c.data))
-                else:
-                    chunks.append(c.data)
+                chunks.append(decompress_chunk(c))
             else:
                 f.seek(ln, 1)
     return sizes, chunks, t0, t1

@@ -38,11 +38,7 @@ def load_log(path: str):
         raise LogInputError(f"{path}: log not found")
     if p.stat().st_size == 0:
         raise LogInputError(f"{path}: empty file, not an MCAP log")
-    with open(p, "rb") as f:
-        magic = f.read(8)
-    if magic != b"\x89MCAP0\r\n":
-        raise LogInputError(f"{path}: not an MCAP file (no MCAP magic at its start)")
-    try:
+    try:  # the reader checks the MCAP magic first
         L, a, applied = read_arrays(p)
     except LogFormatError as exc:
         raise LogInputError(f"{path}: {exc}") from None
@@ -78,6 +74,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     L, a, applied, cfg = loaded
     summary, sys_, V = report_log(L, a, cfg, args.log)
+    name = summary["run"].get("run_id") or args.log  # what the plots and the layout name the run
     if args.csv and a.n:
         write_csv(args.csv, sys_, a, V)
         summary["csv"] = args.csv
@@ -100,12 +97,12 @@ def cmd_report(args: argparse.Namespace) -> int:
 
         try:
             with open(args.foxglove_layout, "w") as f:
-                f.write(layout_json(sys_, summary["run"].get("run_id") or args.log))
+                f.write(layout_json(sys_, name))
         except OSError as exc:
             raise ConfigError(f"--foxglove-layout: cannot write {args.foxglove_layout!r}: {exc.strerror}") from None
         summary["foxglove_layout"] = args.foxglove_layout
     if args.plots and a.n:
-        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), summary["run"].get("run_id") or args.log)
+        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), name)
     emit(summary, args.json, lambda: report_text(summary))
     return EXIT_OK if a.n else EXIT_FAIL
 

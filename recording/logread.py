@@ -24,6 +24,7 @@ import json
 import os
 import struct
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from numba import njit
 from recording.mcaplog import EFFECTS_ATTACHMENT, TOPICS
 
 __all__ = ["LogData", "LogArrays", "LogFormatError", "read_log", "read_arrays", "log_arrays", "LOOP_FIELDS",
-           "RECORD_SIZE_LIMIT", "MAX_SEQ_JUMP"]
+           "RECORD_SIZE_LIMIT", "MAX_SEQ_JUMP", "decompress_chunk"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
@@ -117,6 +118,28 @@ def _gather(buf, rec, n, cid, out, times):
     return j + 1, m
 
 
+def decompress_chunk(chunk) -> bytes:
+    """The records of an ``mcap.records.Chunk``, decompressed (zstd, lz4 or none).
+
+    Raises
+    ------
+    LogFormatError
+        Another compression.
+    """
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression == "":
+        return chunk.data
+    raise LogFormatError(f"a chunk compressed with {chunk.compression!r}, which dstr does not read (zstd, lz4 "
+                         "or none)")
+
+
 class _Pass:
     """One pass over a log's records: metadata, attachments and channels as they come, and the
     messages as batches (channel key, list of body dicts, (m,) int64 log_times), per chunk and
@@ -160,7 +183,7 @@ class _Pass:
                                        f"{RECORD_SIZE_LIMIT} (corrupt)")
                     pos += 9 + ln
                     if op == _CHUNK:
-                        run.append(self._decompress(Chunk.read(stream(f.read(ln)))))
+                        run.append(decompress_chunk(Chunk.read(stream(f.read(ln)))))
                         run_bytes += len(run[-1])
                         if run_bytes >= _RUN_BYTES:
                             todo, run, run_bytes = run, [], 0  # taken before the split: a failure is not retried
@@ -200,20 +223,6 @@ class _Pass:
     def _channel(self, ch) -> None:
         self._key[ch.id] = self._topic_key.get(ch.topic)
 
-    def _decompress(self, chunk) -> bytes:
-        if chunk.compression == "zstd":
-            import zstandard
-
-            return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-        if chunk.compression == "lz4":
-            import lz4.frame
-
-            return lz4.frame.decompress(chunk.data)
-        if chunk.compression == "":
-            return chunk.data
-        raise LogFormatError(f"a chunk compressed with {chunk.compression!r}, which dstr does not read (zstd, lz4 "
-                             "or none)")
-
     def _chunks(self, run: list):
         """The messages of consecutive decompressed chunks, as one batch per channel."""
         import orjson
@@ -223,8 +232,9 @@ class _Pass:
         if not run:
             return
         raw = run[0] if len(run) == 1 else b"".join(run)
-        ends = np.cumsum([len(r) for r in run], dtype=np.int64)
-        bounds = np.stack([ends - [len(r) for r in run], ends], axis=1)
+        lens = np.array([len(r) for r in run], dtype=np.int64)
+        ends = np.cumsum(lens)
+        bounds = np.stack([ends - lens, ends], axis=1)
         buf = np.frombuffer(raw, dtype=np.uint8)
         rec = np.empty((buf.shape[0] // 9 + 1, 5), dtype=np.int64)
         n = _index_chunk(buf, bounds, rec)
@@ -278,10 +288,11 @@ class LogData:
     attachments: dict = field(default_factory=dict)
     counts: dict = field(default_factory=dict)
 
-    @property
+    @cached_property
     def effects(self) -> dict | None:
         """The realised effects of the run, {column: list of float} per sample k
-        (:mod:`plant_sim.trace_file`'s columns), or None for a run without effects."""
+        (:mod:`plant_sim.trace_file`'s columns), or None for a run without effects (parsed once:
+        the arrays and the report both read it)."""
         data = self.attachments.get(EFFECTS_ATTACHMENT)
         if data is None:
             return None
