@@ -49,10 +49,16 @@ def test_a_trace_of_zeros_is_the_plain_loop_bit_for_bit(seed_sys, tau):
     assert res.metrics[0] == plain.metrics
 
 
+#: The final gains docs/sampled_data.md gives for h = 1 ms. Bit-identity between code paths is
+#: asserted with ``==`` run against run; across hosts the last bits follow the CPU's libm (glibc
+#: picks its exp and sin by CPU features), so a figure from the docs is compared at rel 1e-12.
+SEED_THETA_FINAL = [-0.9604875642273119, -0.7013328805628418, 1.9483415699785298]
+
+
 def test_the_seed_config_keeps_its_figures(seed_sys):
     r = run_single(seed_sys)
     # the figures docs/sampled_data.md gives for h = 1 ms (the effects lane is not in this path)
-    assert r.metrics.theta_final == [-0.9604875642273119, -0.7013328805628418, 1.9483415699785298]
+    assert r.metrics.theta_final == pytest.approx(SEED_THETA_FINAL, rel=1e-12)
     assert r.metrics.tail_rms_e1 == pytest.approx(0.066830965, abs=5e-10)
 
 

@@ -18,6 +18,7 @@ from study.continuous import simulate_continuous
 from study.robust import drift_config, one_step_remainders, residual_bound, sigma_envelope, window_max_norm
 from study.sampled import run_single
 from study.system import build_system
+from tests.test_effects import SEED_THETA_FINAL
 
 pytestmark = pytest.mark.xdist_group("effects")  # the drift runs compile the effects lane
 
@@ -39,7 +40,12 @@ def test_plain_law_in_the_law_tables_config_is_the_seed_law(seed_cfg):
     c = build_coefficients(build_system(seed_cfg).design, 0.001)
     assert list(c[19:22]) == [0.0, 0.0, 0.0]
     r = run_single(build_system(seed_cfg))
-    assert r.metrics.theta_final == [-0.9604875642273119, -0.7013328805628418, 1.9483415699785298]
+    # the same numbers, bit for bit, as a config that has no law tables at all
+    bare = config_to_dict(seed_cfg)
+    bare["adaptation"] = {k: v for k, v in bare["adaptation"].items() if not isinstance(v, dict)}
+    assert run_single(build_system(config_from_dict(bare))).metrics == r.metrics
+    # and the seed's figures (docs/sampled_data.md); the last bits follow the host's libm
+    assert r.metrics.theta_final == pytest.approx(SEED_THETA_FINAL, rel=1e-12)
 
 
 def test_sigma_stays_inside_its_exponential_envelope(ivp_runs):
