@@ -4,7 +4,7 @@ Usage::
 
     python bench/realtime.py [--json] [--duration 60] [--transports zenoh,can] [--timeout-periods N]
                              [--sched-fifo] [--cpu N] [--spin S] [--phase F] [--no-align] [--no-isolate]
-                             [--floor-duration S]
+                             [--floor-duration S] [--without-recorder]
 
 Each transport runs the seed config in real-time mode (controller on its own
 monotonic clock with absolute deadlines, plant on the wall clock) for
@@ -172,6 +172,15 @@ def host_steal_s() -> float | None:
         return None
 
 
+def log_hops(path, cfg) -> dict:
+    """A real-time run's latency, hop by hop, from its MCAP log (what `dstr report` prints)."""
+    from recording.logread import read_arrays
+    from recording.report import hop_series, latency_stats
+
+    _, a, applied = read_arrays(path)
+    return {key: latency_stats(ns) for _, key, _, ns in hop_series(a, applied, cfg.simulation.h)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
@@ -186,6 +195,8 @@ def main(argv=None) -> int:
     ap.add_argument("--phase", type=float, default=None, help="run.phase_fraction")
     ap.add_argument("--no-align", action="store_true", help="run.align_phase = false (deadlines at the nominal phase)")
     ap.add_argument("--no-isolate", action="store_true", help="run.isolate_cpu = false (the loop shares its CPU)")
+    ap.add_argument("--without-recorder", action="store_true",
+                    help="also run each transport without the recorder (no log, so no hops), after the run with it")
     args = ap.parse_args(argv)
     rows = {}
     hot = hot_step_times()
@@ -213,7 +224,13 @@ def main(argv=None) -> int:
             s["host_steal_s"] = None if steal0 is None else steal1 - steal0
             s["status"] = o.status
             s["messages"] = o.messages
+            s["hops"] = log_hops(o.log, cfg) if o.log else {}
             rows[tr] = s
+            if args.without_recorder:
+                o = run(cfg, record=False)
+                s = realtime_summary(cfg, o.plant, o.controller, compare=False)
+                s["status"], s["messages"] = o.status, o.messages
+                rows[f"{tr}, no recorder"] = s
     if args.json:
         print(json.dumps({"realtime": rows, "hot": hot, "floor": floor}))
         return 0
@@ -228,6 +245,11 @@ def main(argv=None) -> int:
               f"{us(s.get('latency_p50_s')):>8} {us(s.get('latency_p99_s')):>8} {us(s.get('step_time_p50_s')):>8} "
               f"{us(s.get('step_time_p99_s')):>8}        {us(s.get('phase_s')):>10}  "
               f"{'n/a' if s.get('host_steal_s') is None else '%.2f s' % s['host_steal_s']}")
+    for tr, s in rows.items():
+        if s.get("hops"):
+            print(f"{tr}: where the sensor-to-actuator latency goes (from the log), p50 / p99 / max [us]:")
+            for key, st in s["hops"].items():
+                print(f"  {key:<27} {us(st['p50_s']):>9} {us(st['p99_s']):>9} {us(st['max_s']):>9}")
     for name, f in floor.items():
         print(f"bare deadline loop on CPU {f['cpu']}, {name}: {f['cycles']} cycles, overruns {f['overruns']} "
               f"(late > h: {f['late_over_h']}), late p99 {us(f['wake_late_p99_s'])} us, max "

@@ -73,7 +73,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if loaded is None:
         return EXIT_USAGE
     L, a, applied, cfg = loaded
-    summary, sys_, V = report_log(L, a, cfg, args.log)
+    summary, sys_, V = report_log(L, a, cfg, args.log, applied)
     name = summary["run"].get("run_id") or args.log  # what the plots and the layout name the run
     if args.csv and a.n:
         write_csv(args.csv, sys_, a, V)
@@ -102,7 +102,7 @@ def cmd_report(args: argparse.Namespace) -> int:
             raise ConfigError(f"--foxglove-layout: cannot write {args.foxglove_layout!r}: {exc.strerror}") from None
         summary["foxglove_layout"] = args.foxglove_layout
     if args.plots and a.n:
-        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), name)
+        summary["plots"] = write_plots(args.plots, sys_, a, V, summary.get("latency"), name, applied)
     emit(summary, args.json, lambda: report_text(summary))
     return EXIT_OK if a.n else EXIT_FAIL
 

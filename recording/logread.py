@@ -51,7 +51,7 @@ RECORD_SIZE_LIMIT = 1 << 28
 #: and the timestamps [ns] of the latency figures.
 LOOP_FIELDS = {
     "meas": (("x1", "f8"), ("x2", "f8"), ("send_ns", "i8")),
-    "act": (("u", "f8"), ("meas_recv_ns", "i8"), ("step_ns", "i8"), ("send_ns", "i8")),
+    "act": (("u", "f8"), ("t", "f8"), ("meas_recv_ns", "i8"), ("step_ns", "i8"), ("send_ns", "i8")),
     "tele": (("r", "f8"), ("xm1", "f8"), ("xm2", "f8"), ("theta1", "f8"), ("theta2", "f8"), ("theta_r", "f8")),
 }
 
@@ -376,6 +376,17 @@ class LogArrays:
     #: (n,) True where the simulated network lost the measurement: nothing was measured or
     #: sent (x is NaN, u is 0, has_meas and has_act are False there)
     lost: np.ndarray | None = None
+    #: Real-time runs only (None in lockstep), (n,) int64: row i is controller cycle ``cycle[i]``,
+    #: which used measurement ``meas_seq[i]`` (its actuation's ``t`` / h). A real-time row is a
+    #: cycle that stepped, in cycle order; the fields above are of that cycle and that measurement.
+    cycle: np.ndarray | None = None
+    meas_seq: np.ndarray | None = None
+    #: Real-time runs only: (n,) the plant time [s] of the measurement each row used (its ``t``)
+    t_meas: np.ndarray | None = None
+    #: Real-time runs only: cycle seqs absent from the actuation and telemetry channels whose
+    #: cycle did not step (skipped after a late wake-up, or with no measurement yet:
+    #: ``/dstr/timing`` lists the cycles that stepped). These are not in ``missing``.
+    not_stepped: list = field(default_factory=list)
 
 
 #: Largest step [samples] a loop channel's seq may take past the largest one before it: a run's
@@ -508,7 +519,8 @@ def read_arrays(path, capacity: int = 0) -> tuple[LogData, LogArrays, dict]:
     cols: dict = {}
     kept: dict = {k: [] for k in _KEPT}
     counts = {k: 0 for k in TOPICS}
-    applied: dict = {"t_meas": [], "latency_s": []}
+    applied: dict = {"t_meas": [], "latency_s": [], "t_apply": [], "log_ns": []}
+    timing_seqs: list = []
     for key, objs, lt in p.batches():
         counts[key] += len(objs)
         if not cols:  # the run's config comes before the first message: its samples size the arrays
@@ -522,12 +534,20 @@ def read_arrays(path, capacity: int = 0) -> tuple[LogData, LogArrays, dict]:
         elif key == "applied":
             applied["t_meas"].append(np.array([d["t_meas"] for d in objs], dtype=float))
             applied["latency_s"].append(np.array([d["latency_s"] for d in objs], dtype=float))
+            applied["t_apply"].append(np.array([d["t_apply"] for d in objs], dtype=float))
+            applied["log_ns"].append(np.asarray(lt, dtype=np.int64))
+        elif key == "timing":
+            timing_seqs.append(np.array([d["seq"] for d in objs], dtype=np.int64))
     if not cols:
         cols = {k: _Columns(k, 1, log_time=(k == "act")) for k in LOOP_FIELDS}
     for c in cols.values():
         c.flush()
     L = LogData(kept, {}, p.metadata, p.complete, p.error, p.attachments, counts)
-    app = {k: np.concatenate(v) if v else np.zeros(0) for k, v in applied.items()}
+    app = {k: np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if k == "log_ns" else float)
+           for k, v in applied.items()}
+    ran = np.concatenate(timing_seqs) if timing_seqs else None
+    if L.run.get("mode") == "realtime":
+        return L, _assemble_realtime(L, cols, ran), app
     return L, _assemble(L, cols), app
 
 
@@ -561,7 +581,7 @@ def _assemble(L: LogData, cols: dict) -> LogArrays:
     if not has_m.all():
         x[~has_m] = np.nan  # no measurement, no state (absent rows hold zeros)
     u = af[:n, 0]
-    # the fields of LOOP_FIELDS by position: meas (x1, x2 | send_ns), act (u | meas_recv_ns,
+    # the fields of LOOP_FIELDS by position: meas (x1, x2 | send_ns), act (u, t | meas_recv_ns,
     # step_ns, send_ns, log_time), tele (r, xm1, xm2, theta1, theta2, theta_r); an absent row is 0
     return LogArrays(
         n=n, x=x, u=u, r=tf[:n, 0], xm=tf[:n, 1:3], theta=tf[:n, 3:6], has_meas=has_m, has_act=has_a,
@@ -570,6 +590,64 @@ def _assemble(L: LogData, cols: dict) -> LogArrays:
         duplicates={k: c.dups for k, c in cols.items()},
         missing={"meas": meas.missing(lost_k), "act": act.missing(lost_k), "tele": tele.missing()},
         lost=lost,
+    )
+
+
+def _h_of(metadata: dict) -> float:
+    """The run's sample time h [s], from the log's ``dstr.config`` record."""
+    try:
+        h = float(json.loads(metadata["dstr.config"]["config"])["simulation"]["h"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(f"a real-time log without a usable dstr.config record ({type(exc).__name__}: {exc}): "
+                             "its actuations cannot be paired with their measurements") from None
+    if not (np.isfinite(h) and h > 0.0):
+        raise LogFormatError(f"a real-time log whose config has h = {h!r}")
+    return h
+
+
+def _assemble_realtime(L: LogData, cols: dict, ran: np.ndarray | None) -> LogArrays:
+    """A real-time log's rows: one per controller cycle that stepped, in cycle order.
+
+    In real time the controller's seq is its cycle, not the plant's sample: each cycle uses the
+    newest measurement it has (again, if none came since the last cycle) and names it by the
+    actuation's ``t``, the measurement's plant time. Row i pairs cycle j's actuation and
+    telemetry with measurement round(t / h), as the controller's own per-cycle record does.
+    """
+    meas, act, tele = cols["meas"], cols["act"], cols["tele"]
+    h = _h_of(L.metadata)
+    cap = max(meas.hi, act.hi, tele.hi) + 1
+    mf, mi, mp = meas.rows(cap)
+    af, ai, ap = act.rows(cap)
+    tf, _, tp = tele.rows(cap)
+    j = np.flatnonzero(ap & tp)
+    m = np.rint(af[j, 1] / h).astype(np.int64)
+    if m.size and (m.min() < 0 or m.max() >= cap + MAX_SEQ_JUMP):
+        bad = int(m.min()) if m.min() < 0 else int(m.max())
+        raise LogFormatError(f"a real-time actuation answers the measurement of sample {bad}, outside the run")
+    has_m = np.zeros(j.size, dtype=bool)
+    inside = m < cap
+    has_m[inside] = mp[m[inside]]
+    mm = np.where(has_m, m, 0)
+    x = mf[mm, 0:2]
+    x[~has_m] = np.nan
+    # absent cycle seqs: cycles that did not step when /dstr/timing has no row for them, else
+    # missing frames
+    absent = {"act": np.flatnonzero(~ap[:act.hi + 1]), "tele": np.flatnonzero(~tp[:tele.hi + 1])}
+    not_stepped: list = []
+    missing = {"meas": meas.missing()}
+    if ran is not None:
+        for k, a_ in absent.items():
+            missing[k] = a_[np.isin(a_, ran)].tolist()
+        both = np.union1d(absent["act"], absent["tele"])
+        not_stepped = both[~np.isin(both, ran)].tolist()
+    else:  # no record of the cycles that ran (a run that did not finish): every gap is missing
+        missing.update({k: a_.tolist() for k, a_ in absent.items()})
+    return LogArrays(
+        n=int(j.size), x=x, u=af[j, 0], r=tf[j, 0], xm=tf[j, 1:3], theta=tf[j, 3:6], has_meas=has_m,
+        has_act=np.ones(j.size, dtype=bool), meas_send_ns=np.where(has_m, mi[mm, 0], 0),
+        meas_recv_ns=ai[j, 0], act_send_ns=ai[j, 2], act_log_ns=ai[j, 3], step_ns=ai[j, 1],
+        duplicates={k: c.dups for k, c in cols.items()}, missing=missing, lost=np.zeros(j.size, dtype=bool),
+        cycle=j.astype(np.int64), meas_seq=m, t_meas=af[j, 1], not_stepped=not_stepped,
     )
 
 

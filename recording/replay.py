@@ -40,6 +40,9 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
     ck, cp = command_from_config(cfg.command).compile()
     st = k_.state
     names = ("xm1", "xm2", "theta1", "theta2", "theta_r")
+    # a real-time row is a controller cycle: r is the command at the cycle's time, and the kernel
+    # steps once per cycle that stepped (a skipped cycle advances nothing)
+    ks = np.arange(a.n) if a.cycle is None else a.cycle
     for k0 in range(0, a.n, _BLOCK):
         k1 = min(a.n, k0 + _BLOCK)
         # the logged values as Python floats, row by row: tele (r, xm1, xm2, theta1, theta2, theta_r)
@@ -47,15 +50,16 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
         x = a.x[k0:k1].tolist()
         u_log = a.u[k0:k1].tolist()
         has = a.has_meas[k0:k1].tolist()
+        kk = ks[k0:k1].tolist()
         for j in range(k1 - k0):
-            k = k0 + j
+            k = kk[j]
             row = tele[j]
             r = command_value(ck, cp, k * h)
             if row[0] != r:
-                return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "r", "logged": row[0], "replayed": r}}
+                return {"ok": False, "samples": k0 + j, "mismatch": {"seq": k, "field": "r", "logged": row[0], "replayed": r}}
             for i, nm in enumerate(names):
                 if row[i + 1] != st[i]:
-                    return {"ok": False, "samples": k,
+                    return {"ok": False, "samples": k0 + j,
                             "mismatch": {"seq": k, "field": nm, "logged": row[i + 1], "replayed": float(st[i])}}
             if not has[j]:
                 # the simulated network lost measurement k (the log's realised effects say so): no
@@ -64,7 +68,7 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
                 continue
             u = kernel_step(k_.coef, st, x[j][0], x[j][1], r)
             if u_log[j] != u:
-                return {"ok": False, "samples": k, "mismatch": {"seq": k, "field": "u", "logged": u_log[j], "replayed": u}}
+                return {"ok": False, "samples": k0 + j, "mismatch": {"seq": k, "field": "u", "logged": u_log[j], "replayed": u}}
     N = build_system(cfg).N  # None: a run until stopped has no expected length
     return {"ok": a.n > 0, "samples": a.n, "mismatch": None, "log_complete": L.complete,
             "expected_samples": None if N is None else N + 1}

@@ -12,7 +12,8 @@ from study.metrics import closed_loop_metrics
 from study.system import build_system
 
 __all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
-           "PLOT_COLUMNS", "END_STATUS_NAMES", "CSV_BLOCK"]
+           "PLOT_COLUMNS", "END_STATUS_NAMES", "CSV_BLOCK", "hop_series", "match_applied", "sample_times",
+           "HOPS_LOCKSTEP", "HOPS_REALTIME"]
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -35,14 +36,83 @@ def _timing(a: LogArrays) -> dict:
             "step": a.step_ns[sel], "act_log": a.act_log_ns[sel]}
 
 
-def _hops(a: LogArrays) -> dict:
-    T = _timing(a)
-    # one hop at a time: each difference is a temporary of the run's length
-    return {"plant_to_controller": latency_stats(T["recv"] - T["meas_send"]),
-            "controller_step": latency_stats(T["step"]),
-            "controller_in_to_out": latency_stats(T["act_send"] - T["recv"]),
-            "controller_to_recorder": latency_stats(T["act_log"] - T["act_send"]),
-            "sensor_to_actuator_send": latency_stats(T["act_send"] - T["meas_send"])}
+def sample_times(a: LogArrays, h: float) -> np.ndarray:
+    """Each row's time [s]: k h of sample k (lockstep), of controller cycle k (real time)."""
+    return (np.arange(a.n) if a.cycle is None else a.cycle) * h
+
+
+#: The hops :func:`hop_series` gives, (label, summary key, drawn in the report's histogram):
+#: lockstep (every timestamp is on the wire) and real time (the controller stamps a cycle once,
+#: at its wake-up; the plant's due instants and apply times come from ``/dstr/applied``).
+HOPS_LOCKSTEP = (("plant -> controller", "plant_to_controller", True),
+                 ("controller step", "controller_step", False),
+                 ("controller in -> out", "controller_in_to_out", True),
+                 ("controller -> recorder", "controller_to_recorder", False),
+                 ("sensor -> actuation sent", "sensor_to_actuator_send", True))
+HOPS_REALTIME = (("plant sends late", "plant_send_late", True),
+                 ("plant -> controller's cycle", "plant_to_controller_cycle", True),
+                 ("controller step", "controller_step", False),
+                 ("controller's cycle -> plant applies", "controller_to_plant_apply", True),
+                 ("controller -> recorder", "controller_to_recorder", False),
+                 ("sensor -> actuator (at the plant)", "sensor_to_actuator", True))
+
+
+def hop_series(a: LogArrays, applied: dict | None = None, h: float | None = None) -> list:
+    """Where a sample's time goes, hop by hop: ``[(label, key, drawn, ns)]``, ``ns`` a float
+    array of one latency per sample [ns; NaN where the hop did not happen] (docs/logging.md
+    and, for real time, docs/realtime.md "Where the latency goes").
+
+    ``applied`` and ``h`` (the real-time plant's applied actuations, the sample time [s]) are
+    needed for a real-time log's hops to and at the plant; without them those hops are empty.
+    """
+    if a.cycle is None:
+        T = _timing(a)
+        v = (T["recv"] - T["meas_send"], T["step"], T["act_send"] - T["recv"], T["act_log"] - T["act_send"],
+             T["act_send"] - T["meas_send"])
+        return [(lab, key, drawn, np.asarray(x, dtype=float)) for (lab, key, drawn), x in zip(HOPS_LOCKSTEP, v)]
+    applied = applied or {}
+    empty = np.zeros(0)
+    late, to_plant = empty, empty
+    t_app = applied.get("t_apply", empty)
+    if t_app.size and h:
+        log_ns = applied["log_ns"]
+        # the recorder stamps an applied actuation at t0 + int(t_apply * 1e9): t0 is the plant's
+        # time 0 on the common clock, and sample k was due at t0 + k h
+        t0 = int(log_ns[0]) - int(t_app[0] * 1e9)
+        due = t0 + np.rint(a.meas_seq * (h * 1e9)).astype(np.int64)
+        late = np.where(a.has_meas, a.meas_send_ns - due, np.nan)
+        i = match_applied(a, applied)
+        to_plant = np.where(i >= 0, log_ns[i] - a.act_send_ns, np.nan)
+    v = (late, np.where(a.has_meas, a.meas_recv_ns - a.meas_send_ns, np.nan), a.step_ns, to_plant,
+         a.act_log_ns - a.act_send_ns, applied.get("latency_s", empty) * 1e9)
+    return [(lab, key, drawn, np.asarray(x, dtype=float)) for (lab, key, drawn), x in zip(HOPS_REALTIME, v)]
+
+
+def _hops(a: LogArrays, applied: dict | None = None, h: float | None = None) -> dict:
+    """p50 / p99 / max of every hop of :func:`hop_series`, by key."""
+    return {key: latency_stats(ns) for _, key, _, ns in hop_series(a, applied, h)}
+
+
+def match_applied(a: LogArrays, applied: dict) -> np.ndarray:
+    """A real-time log's rows: the index of each row's actuation among the applied ones
+    (``/dstr/applied``, in log order; -1 where the plant applied none: lost on the bus, or stale).
+
+    The plant applies actuations in the order they come, each answering the measurement whose
+    plant time ``t_meas`` it carries; a cycle that used a measurement again sends another answer
+    to it. Row i is matched to the applied actuation of the same ``t_meas`` and the same rank
+    among the rows and among the applied actuations of that ``t_meas``.
+    """
+    out = np.full(a.n, -1, dtype=np.int64)
+    t_e = applied.get("t_meas", np.zeros(0))
+    if not a.n or not t_e.size or a.t_meas is None:
+        return out
+    t_r = a.t_meas
+    lo = np.searchsorted(t_e, t_r, side="left")
+    hi = np.searchsorted(t_e, t_r, side="right")
+    idx = lo + (np.arange(a.n) - np.searchsorted(t_r, t_r, side="left"))
+    ok = idx < hi
+    out[ok] = idx[ok]
+    return out
 
 
 def latency_trace(L: LogData, applied: dict, cfg) -> dict:
@@ -87,7 +157,7 @@ def latency_trace(L: LogData, applied: dict, cfg) -> dict:
     return {"jitter_s": jit, "act_lost": lost}
 
 
-def report_log(L: LogData, a: LogArrays, cfg, path) -> tuple[dict, object, np.ndarray]:
+def report_log(L: LogData, a: LogArrays, cfg, path, applied: dict | None = None) -> tuple[dict, object, np.ndarray]:
     """Analyse a read log: (summary dict, system, V).
 
     Parameters
@@ -98,6 +168,9 @@ def report_log(L: LogData, a: LogArrays, cfg, path) -> tuple[dict, object, np.nd
         The run's config, rebuilt from the log's ``dstr.config`` record and validated.
     path : str or Path
         The log's path (named in the summary).
+    applied : dict, optional
+        The real-time plant's applied actuations (the third value of ``read_arrays``): a
+        real-time log's hops to the plant need them.
     """
     sys_ = build_system(cfg)
     summary = {
@@ -136,7 +209,9 @@ def report_log(L: LogData, a: LogArrays, cfg, path) -> tuple[dict, object, np.nd
         V[np.arange(a.n)[keep][: Vk.shape[0]]] = Vk
         summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                         "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
-                        "latency": _hops(a)})
+                        "latency": _hops(a, applied, cfg.simulation.h)})
+        if a.cycle is not None:
+            summary["cycles_not_stepped"] = len(a.not_stepped)
         if sys_.N is not None and a.n < sys_.N + 1:
             summary["note"] = (f"log holds samples 0..{a.n - 1} of 0..{sys_.N}; metrics (tail window "
                                f"included) are over the samples present")
@@ -187,7 +262,7 @@ def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
         f.write(CSV_HEADER + "\n")
         for k0 in range(0, a.n, CSV_BLOCK):
             sl = slice(k0, min(a.n, k0 + CSV_BLOCK))
-            t = np.arange(sl.start, sl.stop) * sys_.h
+            t = sample_times(a, sys_.h)[sl]
             e = a.x[sl] - a.xm[sl]
             vdot = -np.einsum("ni,ij,nj->n", e, sys_.design.Q, e)
             cols = np.column_stack([t, a.r[sl], a.x[sl], a.xm[sl], e, a.theta[sl], a.u[sl], V[sl], vdot])
@@ -246,11 +321,12 @@ def _arg_reduceat(v: np.ndarray, edges: np.ndarray, target: np.ndarray) -> np.nd
 
 
 def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
-                config_name: str | None = None) -> list[str]:
+                config_name: str | None = None, applied: dict | None = None) -> list[str]:
     """PNG plots: states, tracking error, gains with theta*, V, latency histogram.
 
     ``config_name`` names the run in every title, with its h and tau (`dstr report`
-    passes the run id, or the log's file name); None: no such suffix.
+    passes the run id, or the log's file name); None: no such suffix. ``applied``: a real-time
+    log's applied actuations, for its hops to the plant (:func:`hop_series`).
     """
     import matplotlib
 
@@ -263,7 +339,7 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t = np.arange(a.n) * sys_.h
+    t = sample_times(a, sys_.h)
     files = []
     suffix = (f"\nrun: {config_name}, h = {g(sys_.h * 1e3)} ms, tau = {g(sys_.tau * 1e3)} ms"
               if config_name else "")  # a title's second line
@@ -332,12 +408,8 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
     ax.grid(True)
     save(fig, "lyapunov.png")
 
-    T = _timing(a)
-    meas_send, recv, act_send = T["meas_send"], T["recv"], T["act_send"]
-    series = [(lab, key, (v * 1e-3)[np.isfinite(v * 1e-3)]) for lab, key, v in (
-        ("plant -> controller", "plant_to_controller", recv - meas_send),
-        ("controller in -> out", "controller_in_to_out", act_send - recv),
-        ("sensor -> actuation sent", "sensor_to_actuator_send", act_send - meas_send))]
+    series = [(lab, key, (v * 1e-3)[np.isfinite(v)]) for lab, key, drawn, v in hop_series(a, applied, sys_.h)
+              if drawn]
     hi_us = max((float(np.percentile(us, 99.5)) * 1.2 for _, _, us in series if us.size), default=1.0) + 1.0
     unit, scale = ("ms", 1e-3) if hi_us > 5000.0 else ("µs", 1.0)
     bins = np.linspace(0.0, hi_us * scale, 121)
@@ -372,8 +444,12 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
 def report_text(s: dict) -> str:
     """The human summary of :func:`report_log`'s dict."""
     lines = [f"log {s['log']} ({'complete' if s['complete_file'] else 'recovered: no footer'})",
-             f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of "
-             f"{s['expected_samples'] if s['expected_samples'] is not None else '(a run until stopped)'}",
+             (f"  run {s['run'].get('run_id')} over {s['run'].get('transport')}, samples {s['samples']} of "
+              f"{s['expected_samples'] if s['expected_samples'] is not None else '(a run until stopped)'}"
+              if "cycles_not_stepped" not in s else
+              f"  real-time run {s['run'].get('run_id')} over {s['run'].get('transport')}: {s['samples']} controller "
+              f"cycles stepped, {s['cycles_not_stepped']} did not, of {s['expected_samples'] or 'a run until stopped'} "
+              "plant samples; each cycle is paired with the measurement it used"),
              f"  messages {s['messages']}", f"  duplicates {s['duplicates']}  missing {s['missing']}"]
     lines.append("  rejected frames in the log, by reason: "
                  + (", ".join(f"{k} {v}" for k, v in sorted(s["rejected"].items())) or "none"))

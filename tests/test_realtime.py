@@ -471,3 +471,43 @@ def test_realtime_applies_the_sensor_actuator_and_plant_effects_and_its_timing_r
     o2 = run(lock, record=False)
     assert o2.status == "complete", o2.messages
     assert o2.plant["effects"]["act_lost"] == info["act_lost"]
+
+
+def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_used(rt_run):
+    """In real time the controller's seq is its cycle, not the plant's sample. `dstr report`
+    pairs each cycle with the measurement its actuation answers, so the log's tracking figures
+    are the run's own, bit for bit; `dstr replay` reproduces every cycle; and the hops to and
+    at the plant add up to the latency the plant measured."""
+    from recording.logread import read_arrays
+    from recording.replay import replay_log
+    from recording.report import hop_series, match_applied, report_log
+
+    tr, cfg, o, _ = rt_run
+    L, a, applied = read_arrays(o.log)
+    s = realtime_summary(cfg, o.plant, o.controller, compare=False)
+    summary, _, _ = report_log(L, a, cfg, o.log, applied)
+    for f in ("theta_final", "tail_rms_e1", "max_dV", "sum_pos_dV", "diverged", "steps"):
+        assert summary[f] == s[f], (f, summary[f], s[f])
+    # one row per cycle that stepped, using the measurement the controller's record names
+    log = np.asarray(o.controller["log"])
+    ran = log[np.isfinite(log[:, 0])]
+    assert a.n == ran.shape[0] == o.controller["cycles"]
+    assert np.array_equal(a.meas_seq, ran[:, LOG_COLUMNS.index("meas_seq")].astype(np.int64))
+    assert np.array_equal(a.x, ran[:, [LOG_COLUMNS.index("x1"), LOG_COLUMNS.index("x2")]])
+    # a cycle that did not step (skipped, or no measurement yet) is not a frame the log lost
+    idle = np.flatnonzero(~np.isfinite(log[: int(a.cycle[-1]) + 1, 0]))
+    assert a.not_stepped == idle.tolist() and summary["cycles_not_stepped"] == idle.size
+    assert summary["missing"] == {"meas": 0, "act": 0, "tele": 0}
+    assert replay_log(L, a, cfg)["ok"]
+    # every applied actuation is matched to the cycle that sent it, in order, once
+    i = match_applied(a, applied)
+    got = i[i >= 0]
+    assert got.size == len(o.plant["events"]) and np.array_equal(got, np.arange(got.size))
+    np.testing.assert_array_equal(applied["t_meas"][got], a.t_meas[i >= 0])
+    # due -> sent -> used by the cycle -> applied: the hops of a row sum to its measured latency,
+    # to the nanosecond the log's timestamps are rounded to
+    hops = {key: ns for _, key, _, ns in hop_series(a, applied, cfg.simulation.h)}
+    total = hops["plant_send_late"] + hops["plant_to_controller_cycle"] + hops["controller_to_plant_apply"]
+    lat_ns = applied["latency_s"][got] * 1e9
+    assert np.all(np.abs(total[i >= 0] - lat_ns) <= 2.0), float(np.max(np.abs(total[i >= 0] - lat_ns)))
+    assert np.all(hops["plant_to_controller_cycle"][a.has_meas] >= 0)
