@@ -10,7 +10,8 @@ Each transport runs the seed config in real-time mode (controller on its own
 monotonic clock with absolute deadlines, plant on the wall clock) for
 ``--duration`` seconds at h = 1 ms, with the MCAP recorder, and prints the
 run summary's timing figures beside the exact sampled loop at tau = the
-measured median sensor-to-actuator latency. Before the runs it measures the
+measured median sensor-to-actuator latency, and that latency hop by hop from the run's log
+(``--without-recorder``: each transport again without the recorder). Before the runs it measures the
 floor: the overruns of a bare deadline loop (no bus, no kernel, no recorder)
 on the same CPU, with the other CPUs idle and busy.
 """

@@ -163,9 +163,9 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             # Lower this thread only, after the transport's own threads have started: in
             # lockstep they stay at the loop's priority and keep taking frames off the bus into
             # memory while this thread (formatting and writing, the costly part) waits for a CPU.
-            # In real time every thread of the recorder goes down: they share the CPUs the loop's
-            # bus threads are on (run.isolate_cpu keeps only the loop thread apart), and a frame
-            # that waits for the recorder is late for nobody.
+            # In real time every thread of the recorder goes to SCHED_IDLE: they share the CPUs
+            # the loop's bus threads are on (run.isolate_cpu keeps only the loop thread apart), and
+            # a frame that waits for the recorder is late for nobody.
             _lower_priority(every_thread=cfg.run.mode == "realtime")
             if out:
                 Path(str(out) + ".ready").write_text("ready")
@@ -393,36 +393,50 @@ SERVICE_OUTCOME_WAIT_S = 10.0
 #: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
 #: (a nice 10 process weighs ~1/9 of a nice 0 one in CFS); the recorder catches up from its
 #: receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop waits on the bus.
-#: In real time every thread of the recorder is lowered (its bus threads too): at the recorder's
-#: priority, its frames delayed the loop's own bus threads on the CPUs they share, and the
-#: sensor-to-actuator latency's p99 over Zenoh with them (docs/realtime.md, "Where the latency
-#: goes").
+#: In real time every thread of the recorder, its bus threads too, is put in the SCHED_IDLE class:
+#: it runs only on CPU time nothing else of the run wants, and any thread of the loop that wakes
+#: takes the CPU from it at once. At the loop's priority, or at nice 10 (which on an EEVDF kernel
+#: does not make a woken thread preempt it), its work delayed the loop's bus threads on the CPUs
+#: they share, and the sensor-to-actuator latency's p99 over Zenoh with them (docs/realtime.md,
+#: "Where the latency goes").
 RECORDER_NICE = 10
 
 
 def _lower_priority(every_thread: bool = False) -> None:
-    """Lower this thread (Linux: a thread's niceness is its own) by :data:`RECORDER_NICE`, and
-    with ``every_thread`` every other thread of the process to the same niceness."""
+    """Lower this thread (Linux: a thread's niceness is its own) by :data:`RECORDER_NICE`; with
+    ``every_thread``, put every thread of the process in the ``SCHED_IDLE`` class instead
+    (threads started later inherit it), or, where that is refused, at this niceness."""
     import os
 
+    if every_thread:
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:  # no /proc: this thread only
+            tids = [0]
+        refused = None
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            except ProcessLookupError:  # a thread that has just ended
+                pass
+            except (OSError, AttributeError) as exc:
+                refused = exc
+        if refused is None:
+            return
+        print(f"dstr record: warning: cannot use SCHED_IDLE ({refused}); lowering the niceness instead",
+              file=sys.stderr)
     try:
-        os.nice(RECORDER_NICE)
+        mine = os.nice(RECORDER_NICE)
     except (OSError, AttributeError) as exc:  # not permitted or not POSIX: record at normal priority
         print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
         return
-    if not every_thread:
-        return
-    mine = os.getpriority(os.PRIO_PROCESS, 0)
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:  # no /proc: only this thread is lowered
-        return
-    for tid in tids:
-        try:
-            if os.getpriority(os.PRIO_PROCESS, tid) < mine:
-                os.setpriority(os.PRIO_PROCESS, tid, mine)
-        except OSError:  # a thread that has just ended
-            pass
+    if every_thread:
+        for tid in [int(t) for t in os.listdir("/proc/self/task")]:
+            try:
+                if os.getpriority(os.PRIO_PROCESS, tid) < mine:
+                    os.setpriority(os.PRIO_PROCESS, tid, mine)
+            except OSError:  # a thread that has just ended
+                pass
 
 
 #: Most frames the recorder's Zenoh receive queue holds [frames]: ~220 MB at ~210 B per

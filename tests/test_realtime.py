@@ -511,3 +511,18 @@ def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_u
     lat_ns = applied["latency_s"][got] * 1e9
     assert np.all(np.abs(total[i >= 0] - lat_ns) <= 2.0), float(np.max(np.abs(total[i >= 0] - lat_ns)))
     assert np.all(hops["plant_to_controller_cycle"][a.has_meas] >= 0)
+
+
+def test_the_realtime_recorder_runs_every_thread_at_idle_priority():
+    """In real time the recorder's every thread, those started before the call (the bus's) and
+    after it, is SCHED_IDLE: a loop thread that wakes on the CPUs they share takes the CPU at once."""
+    code = ("import os, threading, time; from recording.recorder import _lower_priority;"
+            "ev = threading.Event(); before = threading.Thread(target=ev.wait); before.start();"
+            "_lower_priority(every_thread=True);"
+            "after = threading.Thread(target=ev.wait); after.start(); time.sleep(0.05);"
+            "print(sorted({os.sched_getscheduler(int(t)) for t in os.listdir('/proc/self/task')}),"
+            " len(os.listdir('/proc/self/task'))); ev.set()")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    policies, n = p.stdout.split("] ")
+    assert n.strip() == "3" and policies + "]" == f"[{os.SCHED_IDLE}]", (p.stdout, p.stderr)
