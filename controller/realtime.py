@@ -553,10 +553,13 @@ class RealtimeController:
                         if late >= h:
                             # missed whole periods: skip to the current one, do not bunch
                             missed = late // h
+                            if kf + missed >= n_f:
+                                # past the run's last cycle: only the cycles of the run were skipped
+                                skipped += n_f - kf
+                                kf = n_f
+                                break
                             skipped += missed
                             kf += missed
-                            if kf >= n_f:
-                                break
                             deadline = t0 + kf * h
                             late = woke - deadline
                     got = poll(ch_m, m_buf)

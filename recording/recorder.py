@@ -160,13 +160,10 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
             # Lower this thread only, after the transport's own threads have started: they
             # stay at the loop's priority and keep taking frames off the bus into memory
             # while this thread (formatting and writing, the costly part) waits for a CPU.
-            # Lower this thread only, after the transport's own threads have started: in
-            # lockstep they stay at the loop's priority and keep taking frames off the bus into
-            # memory while this thread (formatting and writing, the costly part) waits for a CPU.
-            # In real time every thread of the recorder goes to SCHED_IDLE: they share the CPUs
-            # the loop's bus threads are on (run.isolate_cpu keeps only the loop thread apart), and
-            # a frame that waits for the recorder is late for nobody.
-            _lower_priority(every_thread=cfg.run.mode == "realtime")
+            # Lower this thread only, after the transport's own threads have started: they
+            # stay at the loop's priority and keep taking frames off the bus into memory while
+            # this thread (formatting and writing, the costly part) waits for a CPU.
+            _lower_priority()
             if out:
                 Path(str(out) + ".ready").write_text("ready")
             t_start = time.monotonic()
@@ -389,54 +386,27 @@ STACKS_SIGNAL = signal.SIGUSR1
 #: and a finite run whose END the recorder has seen (a Ctrl-C to the process group).
 SERVICE_OUTCOME_WAIT_S = 10.0
 
-#: Scheduling niceness the recorder adds to its own. The recorder stays off the control loop
-#: in CPU too: when the loop's processes and the recorder want a core at once, the loop gets it
-#: (a nice 10 process weighs ~1/9 of a nice 0 one in CFS); the recorder catches up from its
-#: receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop waits on the bus.
-#: In real time every thread of the recorder, its bus threads too, is put in the SCHED_IDLE class:
-#: it runs only on CPU time nothing else of the run wants, and any thread of the loop that wakes
-#: takes the CPU from it at once. At the loop's priority, or at nice 10 (which on an EEVDF kernel
-#: does not make a woken thread preempt it), its work delayed the loop's bus threads on the CPUs
-#: they share, and the sensor-to-actuator latency's p99 over Zenoh with them (docs/realtime.md,
-#: "Where the latency goes").
+#: Scheduling niceness the recorder's writing thread adds to its own, in both modes. The recorder
+#: stays off the control loop in CPU too: when the loop's processes and the recorder want a core
+#: at once, the loop gets it (a nice 10 thread weighs ~1/9 of a nice 0 one in CFS); the recorder
+#: catches up from its receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop
+#: waits on the bus. Its bus threads keep the loop's priority: they only move frames into that
+#: queue, and a bus thread starved of the CPU would fill the link to it and lose frames. In real
+#: time, at the loop's priority, its writing delayed the loop's bus threads on the CPUs they share
+#: (run.isolate_cpu keeps only the loop thread apart), and the Zenoh latency's p99 with them
+#: (docs/realtime.md, "Where the latency goes"). The SCHED_IDLE class for every thread of it
+#: cut that p99 further, but lost frames with both CPUs busy: it starved the bus threads.
 RECORDER_NICE = 10
 
 
-def _lower_priority(every_thread: bool = False) -> None:
-    """Lower this thread (Linux: a thread's niceness is its own) by :data:`RECORDER_NICE`; with
-    ``every_thread``, put every thread of the process in the ``SCHED_IDLE`` class instead
-    (threads started later inherit it), or, where that is refused, at this niceness."""
+def _lower_priority() -> None:
+    """Lower this thread (Linux: a thread's niceness is its own) by :data:`RECORDER_NICE`."""
     import os
 
-    if every_thread:
-        try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:  # no /proc: this thread only
-            tids = [0]
-        refused = None
-        for tid in tids:
-            try:
-                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
-            except ProcessLookupError:  # a thread that has just ended
-                pass
-            except (OSError, AttributeError) as exc:
-                refused = exc
-        if refused is None:
-            return
-        print(f"dstr record: warning: cannot use SCHED_IDLE ({refused}); lowering the niceness instead",
-              file=sys.stderr)
     try:
-        mine = os.nice(RECORDER_NICE)
+        os.nice(RECORDER_NICE)
     except (OSError, AttributeError) as exc:  # not permitted or not POSIX: record at normal priority
         print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
-        return
-    if every_thread:
-        for tid in [int(t) for t in os.listdir("/proc/self/task")]:
-            try:
-                if os.getpriority(os.PRIO_PROCESS, tid) < mine:
-                    os.setpriority(os.PRIO_PROCESS, tid, mine)
-            except OSError:  # a thread that has just ended
-                pass
 
 
 #: Most frames the recorder's Zenoh receive queue holds [frames]: ~220 MB at ~210 B per

@@ -486,8 +486,10 @@ def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_u
     L, a, applied = read_arrays(o.log)
     s = realtime_summary(cfg, o.plant, o.controller, compare=False)
     summary, _, _ = report_log(L, a, cfg, o.log, applied)
+    info = {"log_complete": o.log_complete, "n": a.n, "cycles": o.controller["cycles"], "missing": summary["missing"],
+            "counts": L.counts, "status": o.status}
     for f in ("theta_final", "tail_rms_e1", "max_dV", "sum_pos_dV", "diverged", "steps"):
-        assert summary[f] == s[f], (f, summary[f], s[f])
+        assert summary[f] == s[f], (f, summary[f], s[f], info)
     # one row per cycle that stepped, using the measurement the controller's record names
     log = np.asarray(o.controller["log"])
     ran = log[np.isfinite(log[:, 0])]
@@ -513,16 +515,16 @@ def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_u
     assert np.all(hops["plant_to_controller_cycle"][a.has_meas] >= 0)
 
 
-def test_the_realtime_recorder_runs_every_thread_at_idle_priority():
-    """In real time the recorder's every thread, those started before the call (the bus's) and
-    after it, is SCHED_IDLE: a loop thread that wakes on the CPUs they share takes the CPU at once."""
-    code = ("import os, threading, time; from recording.recorder import _lower_priority;"
-            "ev = threading.Event(); before = threading.Thread(target=ev.wait); before.start();"
-            "_lower_priority(every_thread=True);"
-            "after = threading.Thread(target=ev.wait); after.start(); time.sleep(0.05);"
-            "print(sorted({os.sched_getscheduler(int(t)) for t in os.listdir('/proc/self/task')}),"
-            " len(os.listdir('/proc/self/task'))); ev.set()")
+
+def test_the_recorder_lowers_only_its_writing_thread():
+    """The recorder's writing thread runs at nice RECORDER_NICE; its bus threads, started before,
+    keep the loop's priority (starved, they would fill the link to the recorder and lose frames)."""
+    code = ("import os, threading; from recording.recorder import RECORDER_NICE, _lower_priority;"
+            "ev = threading.Event(); bus = threading.Thread(target=ev.wait); bus.start();"
+            "before = os.getpriority(os.PRIO_PROCESS, 0); _lower_priority();"
+            "print(before, os.getpriority(os.PRIO_PROCESS, 0), os.getpriority(os.PRIO_PROCESS, bus.native_id),"
+            " RECORDER_NICE); ev.set()")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    policies, n = p.stdout.split("] ")
-    assert n.strip() == "3" and policies + "]" == f"[{os.SCHED_IDLE}]", (p.stdout, p.stderr)
+    before, writer, bus, nice = (int(v) for v in p.stdout.split())
+    assert writer == min(before + nice, 19) and bus == before, p.stdout
