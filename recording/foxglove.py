@@ -41,11 +41,14 @@ PLOTS = (
       (f"{SCRIPT_TOPIC}.sensor_to_actuator_send_us", "sensor -> actuation sent", False)]),
 )
 
-# The user script (TypeScript, Foxglove's user-script API): samples are matched by seq; a
-# sample's outputs are published once its measurement, actuation and telemetry are all in.
+# The user script (TypeScript, Foxglove's user-script API): an actuation and its telemetry are
+# matched by seq, and with the measurement the actuation answers, round(t / h) (the same seq in
+# lockstep; in real time the seq is the controller's cycle, as in recording.logread); a sample's
+# outputs are published once all three are in.
 _SCRIPT = """\
-// dstr validation: e, V, theta* and the latency per hop, from /dstr/measurement, /dstr/actuation
-// and /dstr/telemetry matched by seq, for %(name)s (dstr report LOG --foxglove-layout OUT.json writes one per log);
+// dstr validation: e, V, theta* and the latency per hop, from /dstr/actuation and /dstr/telemetry
+// matched by seq and the /dstr/measurement the actuation answers (seq round(t / h): in real time
+// the seq is the controller's cycle), for %(name)s (dstr report LOG --foxglove-layout OUT.json writes one per log);
 // the numbers below are that config's design (validation only: they are never on the bus).
 import { Input } from "./types";
 
@@ -57,6 +60,8 @@ const GINV = %(Ginv)s;
 const ABSB = %(absb)s;
 const THETA_STAR = %(ts)s;
 const STAR_EVERY = %(every)d;
+const H = %(h)s;  // the sample time [s]
+const KEEP = 1000;  // measurements kept behind the newest one used (a cycle may use one again)
 
 type Out = {
   seq: number; e1: number; e2: number; V: number;
@@ -67,6 +72,7 @@ type Out = {
 const meas = new Map<number, any>();
 const act = new Map<number, any>();
 const tele = new Map<number, any>();
+let dropBelow = 0;  // measurements below this seq are forgotten
 
 function lyapunov(e1: number, e2: number, t: number[]): number {
   const d = [t[0] - THETA_STAR[0], t[1] - THETA_STAR[1], t[2] - THETA_STAR[2]];
@@ -84,9 +90,14 @@ export default function script(
   const store = event.topic === "/dstr/measurement" ? meas : event.topic === "/dstr/actuation" ? act : tele;
   if (store.has(k)) return undefined;  // a duplicate: the first copy counts, as in dstr report
   store.set(k, m);
-  const a = meas.get(k), b = act.get(k), c = tele.get(k);
-  if (a === undefined || b === undefined || c === undefined) return undefined;
-  meas.delete(k); act.delete(k); tele.delete(k);
+  if (store === meas) return undefined;  // published with the actuation that answers it
+  const b = act.get(k), c = tele.get(k);
+  if (b === undefined || c === undefined) return undefined;
+  const j = Math.round(b.t / H);
+  const a = meas.get(j);
+  if (a === undefined) return undefined;
+  act.delete(k); tele.delete(k);
+  for (; dropBelow < j - KEEP; dropBelow++) meas.delete(dropBelow);
   const e1 = a.x1 - c.xm1, e2 = a.x2 - c.xm2;
   const out: Out = {
     seq: k, e1, e2, V: lyapunov(e1, e2, [c.theta1, c.theta2, c.theta_r]),
@@ -135,7 +146,7 @@ def layout(sys_, name: str) -> dict:
     G = [[float(v) for v in row] for row in sys_.Ginv]
     source = _SCRIPT % {"name": name, "topic": SCRIPT_TOPIC, "P": json.dumps(P), "Ginv": json.dumps(G),
                         "absb": repr(float(sys_.absb)), "ts": json.dumps([float(v) for v in sys_.theta_star]),
-                        "every": STAR_EVERY}
+                        "every": STAR_EVERY, "h": repr(float(sys_.h))}
     return {
         "configById": {pid: _plot(title, series) for pid, title, series in PLOTS},
         "globalVariables": {},
