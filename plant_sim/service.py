@@ -140,6 +140,9 @@ class PlantService:
         self._meas = bytearray(MEASUREMENT_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
         self.counters: dict = {}
+        # the seq of the last actuation taken: a later copy of it is a duplicate (the answer to a
+        # retransmitted measurement), an older one stale; with simulated losses it need not be k - 1
+        self._last_act = -1
         self.detect_ns = 0
         self._stop = False
 
@@ -182,7 +185,7 @@ class PlantService:
                 return None, None
             return msg.u, None
         if msg.seq < k:
-            self._count("duplicate" if msg.seq == k - 1 else "stale")
+            self._count("duplicate" if msg.seq == self._last_act else "stale")
         else:
             self._count("out_of_order")
         return None, None
@@ -282,6 +285,7 @@ class PlantService:
                     break
                 if u is not None:
                     u_k = u
+                    self._last_act = k
                     self.act_recv_ns[i] = rx.recv_ns
             if u_k is None:
                 break

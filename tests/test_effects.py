@@ -316,3 +316,25 @@ def test_a_bad_trace_exits_2_and_names_the_problem(tmp_path, body, says):
     path = _toml(tmp_path, f'[network]\ntrace = "{tmp_path / "bad.csv"}"')
     r = dstr_main("run", "--config", path, "--transport", "inproc", "--no-log")
     assert r.returncode == 2 and says in r.stderr, r.stderr
+
+
+def test_a_late_copy_of_the_last_actuation_is_a_duplicate_even_after_a_lost_measurement():
+    """The plant calls a late copy of the last actuation it took a duplicate (the answer to a
+    retransmitted measurement), also when the sample before the current one was lost to the
+    injector, so that the last actuation is k - 2, not k - 1; an older one is stale."""
+    from bus.codec import pack_actuation_into
+    from bus.transport import Channel, Received
+    from plant_sim.service import PlantService
+
+    svc = PlantService.__new__(PlantService)  # the classification alone: no plant, no bus
+    svc.run_tag, svc.h, svc.counters, svc._last_act = 7, 0.001, {}, 5  # took actuation 5; 6 was lost
+
+    def act(seq):
+        buf = bytearray(48)
+        pack_actuation_into(buf, 0, 7, seq, 0, seq * 0.001, 0.5, 0, 0)
+        return Received(Channel.ACT, bytes(buf), 0)
+
+    assert svc._classify(act(5), 7) == (None, None)  # now at sample 7
+    assert svc._classify(act(4), 7) == (None, None)
+    assert svc._classify(act(7), 7) == (0.5, None)
+    assert svc.counters == {"duplicate": 1, "stale": 1}
