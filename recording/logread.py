@@ -388,6 +388,11 @@ class LogArrays:
     #: ``/dstr/timing`` lists the cycles that stepped). These are not in ``missing``.
     not_stepped: list = field(default_factory=list)
 
+    @property
+    def index(self) -> np.ndarray:
+        """Each row's step: sample k (lockstep, row k) or controller cycle ``cycle[i]`` (real time)."""
+        return np.arange(self.n) if self.cycle is None else self.cycle
+
 
 #: Largest step [samples] a loop channel's seq may take past the largest one before it: a run's
 #: seqs come in order, and the columns are sized by the largest seq, so a corrupt one far ahead
@@ -551,12 +556,18 @@ def read_arrays(path, capacity: int = 0) -> tuple[LogData, LogArrays, dict]:
     return L, _assemble(L, cols), app
 
 
+def _logged_simulation(metadata: dict) -> dict:
+    """The ``[simulation]`` table of a log's ``dstr.config`` record (raises KeyError, TypeError
+    or ValueError where there is none usable)."""
+    return json.loads(metadata["dstr.config"]["config"])["simulation"]
+
+
 def _samples_of(metadata: dict) -> int:
     """Seqs a log's loop channels may hold, from its ``dstr.config`` record: N + 2 for a finite
     run (N + 1: the safe-state actuation after the last sample); a run until stopped, or a log
     without a usable config, starts at 2^16 and grows."""
     try:
-        sim = json.loads(metadata["dstr.config"]["config"])["simulation"]
+        sim = _logged_simulation(metadata)
         n = float(sim["duration"]) / float(sim["h"])
     except (KeyError, TypeError, ValueError, ZeroDivisionError):
         return 1 << 16
@@ -596,7 +607,7 @@ def _assemble(L: LogData, cols: dict) -> LogArrays:
 def _h_of(metadata: dict) -> float:
     """The run's sample time h [s], from the log's ``dstr.config`` record."""
     try:
-        h = float(json.loads(metadata["dstr.config"]["config"])["simulation"]["h"])
+        h = float(_logged_simulation(metadata)["h"])
     except (KeyError, TypeError, ValueError) as exc:
         raise LogFormatError(f"a real-time log without a usable dstr.config record ({type(exc).__name__}: {exc}): "
                              "its actuations cannot be paired with their measurements") from None

@@ -42,7 +42,7 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
     names = ("xm1", "xm2", "theta1", "theta2", "theta_r")
     # a real-time row is a controller cycle: r is the command at the cycle's time, and the kernel
     # steps once per cycle that stepped (a skipped cycle advances nothing)
-    ks = np.arange(a.n) if a.cycle is None else a.cycle
+    ks = a.index
     for k0 in range(0, a.n, _BLOCK):
         k1 = min(a.n, k0 + _BLOCK)
         # the logged values as Python floats, row by row: tele (r, xm1, xm2, theta1, theta2, theta_r)

@@ -38,7 +38,7 @@ def _timing(a: LogArrays) -> dict:
 
 def sample_times(a: LogArrays, h: float) -> np.ndarray:
     """Each row's time [s]: k h of sample k (lockstep), of controller cycle k (real time)."""
-    return (np.arange(a.n) if a.cycle is None else a.cycle) * h
+    return a.index * h
 
 
 #: The hops :func:`hop_series` gives, (label, summary key, drawn in the report's histogram):
@@ -260,9 +260,10 @@ def write_csv(path, sys_, a: LogArrays, V: np.ndarray) -> None:
 
     with open(path, "w") as f:
         f.write(CSV_HEADER + "\n")
+        ts = sample_times(a, sys_.h)
         for k0 in range(0, a.n, CSV_BLOCK):
             sl = slice(k0, min(a.n, k0 + CSV_BLOCK))
-            t = sample_times(a, sys_.h)[sl]
+            t = ts[sl]
             e = a.x[sl] - a.xm[sl]
             vdot = -np.einsum("ni,ij,nj->n", e, sys_.design.Q, e)
             cols = np.column_stack([t, a.r[sl], a.x[sl], a.xm[sl], e, a.theta[sl], a.u[sl], V[sl], vdot])
