@@ -23,6 +23,7 @@ realised effects per sample.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import time
@@ -159,6 +160,8 @@ class LogWriter:
         index_types = IndexType.ALL if attachments else IndexType.ALL & ~IndexType.ATTACHMENT
         self._attachments = bool(attachments)
         self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression], index_types=index_types)
+        self._compression = kinds[compression]
+        self._none = CompressionType.NONE
         #: True when the chunk index is spooled to disk (the mcap writer allowed it)
         self.index_spooled = spool_index and _spool_chunk_index(self._w)
         self._closed = False
@@ -246,7 +249,7 @@ class LogWriter:
             import time
 
             time.sleep(self._delay)
-        with self._io:
+        with self._io, self._chunk_compression():
             self._w.flush()
             self._f.flush()
         self.on_disk = dict(self._last)
@@ -259,11 +262,45 @@ class LogWriter:
         self._closed = True
         try:
             with self._io:
+                with self._chunk_compression():
+                    self._w.flush()
                 self._w.finish()
                 self._f.close()
         except DiskError:
             self._abandon_file()
             raise
+
+    @contextlib.contextmanager
+    def _chunk_compression(self):
+        """Around closing the chunk in progress early (the timed flush, the close): store it
+        uncompressed when compressing would not make it smaller, as MCAP allows per chunk.
+
+        A chunk closed early can hold a message or two (the END alone, a quiet bus), and a
+        compressed frame of so few bytes is larger than its input: independent checkers flag
+        that (pymcap-cli doctor: CHUNK_COMPRESSION_INEFFICIENT). The trial compresses this one
+        chunk twice, a few times a second; full chunks, closed by the writer, are compressed
+        once, as configured. An mcap whose writer keeps its chunk elsewhere is left as it is.
+        """
+        w = self._w
+        cb = getattr(w, "_Writer__chunk_builder", None)
+        buf = getattr(getattr(cb, "record_writer", None), "_buffer", None)
+        if self._compression == self._none or not hasattr(w, "_Writer__compression") or buf is None \
+                or not cb.num_messages:
+            yield
+            return
+        data = buf.getbuffer()
+        try:
+            gain = len(_compress(self._compression, data)) < data.nbytes
+        finally:
+            data.release()
+        if gain:
+            yield
+            return
+        w._Writer__compression = self._none
+        try:
+            yield
+        finally:
+            w._Writer__compression = self._compression
 
     def abandon(self) -> None:
         """After a :class:`DiskError`: close the file as it is (no summary, no footer)."""
@@ -281,6 +318,19 @@ class LogWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _compress(kind, data) -> bytes:
+    """``data`` compressed as the mcap writer compresses a chunk of ``kind`` (zstd or lz4)."""
+    from mcap.writer import CompressionType
+
+    if kind == CompressionType.ZSTD:
+        import zstandard
+
+        return zstandard.compress(data)
+    import lz4.frame
+
+    return lz4.frame.compress(data)
 
 
 class _DiskGuard:

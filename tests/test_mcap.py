@@ -202,11 +202,50 @@ def test_every_chunk_compression_reads_back_the_same_messages(tmp_path, compress
         summary = make_reader(f).get_summary()
     assert {c.compression for c in summary.chunk_indexes} == {"" if compression == "none" else compression}
     assert len(summary.chunk_indexes) > 4
+    assert all(c.compressed_size < c.uncompressed_size for c in summary.chunk_indexes if c.compression)
     L = read_log(path)
     assert L.complete and [m["seq"] for m in L.messages["meas"]] == list(range(3000))
     assert L.messages["meas"][1234] == json.loads(body % (1234, 1234 * 0.001, 2234))
     with pytest.raises(ValueError, match="compression must be one of"):
         LogWriter(tmp_path / "bad.mcap", compression="gzip")
+
+
+@pytest.mark.parametrize("compression", ("zstd", "lz4"))
+def test_a_chunk_that_compression_would_not_shrink_is_stored_uncompressed(tmp_path, compression):
+    """A chunk closed early by the timed flush or the close may hold one small message, which a
+    compressed frame would make larger: such a chunk is stored as it is (MCAP's compression is
+    per chunk), every chunk that compression shrinks is compressed, and every message reads back."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+    from mcap.writer import CompressionType
+
+    from recording.mcaplog import LogWriter, _compress
+
+    path = tmp_path / f"{compression}.mcap"
+    w = LogWriter(path, chunk_size=4096, compression=compression, attachments=False)
+    body = '{"seq": %d, "t": %r, "x1": 0.5, "x2": -0.25, "u_applied": 0.0, "send_ns": %d}'
+    for k in range(400):
+        w.write_json("meas", (body % (k, k * 0.001, 1000 + k)).encode(), 2000 + k, 1000 + k, k)
+    w.flush()
+    w.write_json("end", b'{"seq": 400, "status": 0, "send_ns": 7}', 9000, 9000, 400)  # alone in the last chunk
+    w.close()
+    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+        assert len(chunks) > 3
+        for c in chunks:
+            f.seek(c.chunk_start_offset + 9)  # past the record's opcode and length
+            chunk = Chunk.read(ReadDataStream(f))
+            records = chunk.data if c.compression == "" else None
+            if records is not None:  # stored as is: compressing would not have made it smaller
+                assert len(_compress(kind, records)) >= len(records), c
+            else:
+                assert c.compression == compression and c.compressed_size < c.uncompressed_size, c
+    assert chunks[0].compression == compression
+    if compression == "lz4":  # an lz4 frame's own header outweighs what it saves on ~70 bytes
+        assert chunks[-1].compression == ""
+    L = read_log(path)
+    assert [m["seq"] for m in L.messages["meas"]] == list(range(400)) and L.messages["end"][0]["seq"] == 400
 
 
 def _mcap_doctor() -> str | None:
