@@ -5,17 +5,24 @@ Usage::
     python bench/logging_overhead.py [--json] [--duration S] [--repeat R] [--transports zenoh,can]
                                      [--compressions none,zstd,lz4]
 
-Runs the seed config over each bus transport without the recorder and with it, once per chunk
-compression (``log.compression``), interleaved, medians over ``--repeat``. Prints the cost of
-logging as a fraction of lockstep throughput, the log's size and what that makes per hour at the
-config's rate (bytes / (samples x h) x 3600 s), and the messages missing from each log (none
-expected).
+Runs the seed config over each bus transport without the recorder, with a bare subscriber in
+its place, and with the recorder once per chunk compression (``log.compression``), interleaved,
+medians over ``--repeat``. Prints the cost of logging as a fraction of lockstep throughput, the
+log's size and what that makes per hour at the config's rate (bytes / (samples x h) x 3600 s),
+and the messages missing from each log (none expected).
+
+The bare subscriber (``recording.recorder.BARE_ENV``) is the recorder's process subscribed to the
+same channels over the same transport, taking nothing off the bus and writing nothing: over
+Zenoh each frame still goes to it and into zenoh's own ring, over CAN its socket is on the group.
+Its cost is the floor of any listener on the bus, on this machine; the recorder's cost above it
+is its own work (decoding, formatting, writing).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -26,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.lockstep import ROOT, lockstep_rate  # noqa: E402
 from dstr.config import load_config  # noqa: E402
 from recording.logread import log_arrays  # noqa: E402
+from recording.recorder import BARE_ENV  # noqa: E402
 
 __all__ = ["main"]
 
@@ -43,10 +51,15 @@ def main(argv=None) -> int:
     rows = {}
     with tempfile.TemporaryDirectory(prefix="dstr-blog-") as tmp:
         for tr in args.transports.split(","):
-            off = []
+            off, bare = [], []
             on = {c: {"rates": [], "bytes": [], "missing": []} for c in comps}
             for _ in range(args.repeat):
                 off.append(lockstep_rate(tr, args.duration)["steps_per_s"])
+                os.environ[BARE_ENV] = "1"  # the children take the launcher's environment
+                try:
+                    bare.append(lockstep_rate(tr, args.duration, record=True, log_dir=tmp)["steps_per_s"])
+                finally:
+                    del os.environ[BARE_ENV]
                 for c in comps:
                     r = lockstep_rate(tr, args.duration, record=True, log_dir=tmp, compression=c)
                     on[c]["rates"].append(r["steps_per_s"])
@@ -55,8 +68,10 @@ def main(argv=None) -> int:
                     on[c]["bytes"].append(Path(r["log"]).stat().st_size)
                     Path(r["log"]).unlink()
             m_off = statistics.median(off)
+            m_bare = statistics.median(bare)
             row = {"without_recorder_steps_per_s": m_off, "runs_without": [round(v) for v in off],
-                   "steps": int(round(args.duration / h)) + 1}
+                   "bare_subscriber_steps_per_s": m_bare, "bare_cost_fraction": 1.0 - m_bare / m_off,
+                   "runs_bare": [round(v) for v in bare], "steps": int(round(args.duration / h)) + 1}
             for c in comps:
                 m_on = statistics.median(on[c]["rates"])
                 size = statistics.median(on[c]["bytes"])
@@ -71,6 +86,9 @@ def main(argv=None) -> int:
         print(f"{'transport':<10} {'compression':<12} {'no recorder steps/s':>20} {'recorder steps/s':>17} "
               f"{'cost':>7} {'log MB':>8} {'GB/hour':>8} {'missing msgs':>13}")
         for tr, r in rows.items():
+            print(f"{tr:<10} {'(bare sub.)':<12} {r['without_recorder_steps_per_s']:>20,.0f} "
+                  f"{r['bare_subscriber_steps_per_s']:>17,.0f} {100 * r['bare_cost_fraction']:>6.1f}% "
+                  f"{'-':>8} {'-':>8} {'-':>13}")
             for c in comps:
                 q = r[c]
                 print(f"{tr:<10} {c:<12} {r['without_recorder_steps_per_s']:>20,.0f} "

@@ -262,6 +262,10 @@ class ZenohTransport(Transport):
         the same bounded queue (a full one still drops and counts). No thread of ours wakes
         per frame; a frame's ``recv_ns`` is when it was taken, up to one period after it
         arrived.
+    discard : bool
+        Benchmarks only (``bench/logging_overhead.py``, the bare-subscriber floor): subscribe
+        as a reader would, into zenoh's own ring of one frame that nothing takes, so frames
+        reach this session and no Python code runs for them. :meth:`recv` returns None.
     wait : {"block", "park", "spin"}
         "block": a Python callback (on a thread of zenoh-python's) queues each frame and wakes
         the reader: two thread hand-offs per frame, timeouts exact.
@@ -278,8 +282,9 @@ class ZenohTransport(Transport):
 
     def __init__(self, settings: ZenohSettings, run_id: str,
                  subscribe: frozenset[Channel], wait: str = "block", queue_frames: int = 0,
-                 ring_frames: int = RING_FRAMES, take_period_s: float = 0.0) -> None:
+                 ring_frames: int = RING_FRAMES, take_period_s: float = 0.0, discard: bool = False) -> None:
         super().__init__(run_id, subscribe, wait)
+        self.discard = bool(discard)
         if not (isinstance(take_period_s, (int, float)) and 0.0 <= take_period_s <= 1.0):
             raise TransportConfigError(f"take_period_s: must be a number in [0, 1] s, got {take_period_s!r}")
         self.take_period_s = float(take_period_s)
@@ -327,7 +332,10 @@ class ZenohTransport(Transport):
             _remove_stale_socket(ep)
         try:
             self._session = zenoh.open(cfg)
-            if self.subscribe:
+            if self.subscribe and self.discard:
+                self._subscribers.append(self._session.declare_subscriber(
+                    _subscription(self.settings, self.run_id, self.subscribe), zenoh.handlers.RingChannel(1)))
+            elif self.subscribe:
                 # One wildcard subscriber for the run: separate subscribers
                 # deliver independently, which reorders frames across
                 # channels (an END overtaking the last TELE was seen here).

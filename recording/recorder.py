@@ -45,7 +45,7 @@ from recording.results import load_result, save_result_dict
 from recording.seqranges import SeqRanges, count_in, missing_ranges
 
 __all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE", "STACKS_SIGNAL",
-           "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S"]
+           "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S", "BARE_ENV"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
@@ -112,6 +112,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    if os.environ.get(BARE_ENV):
+        return _run_bare(cfg, settings, run_id, out, stop, on_loop_end)
     # every thread's stack to stderr on SIGUSR1, from C (no bytecode needs to run): the
     # launcher asks for it before it kills a recorder it judged stalled
     faulthandler.register(STACKS_SIGNAL, all_threads=True)
@@ -300,6 +302,37 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
     return 0
 
 
+def _run_bare(cfg, settings, run_id: str, out: str | None, stop: dict, on_loop_end) -> int:
+    """Benchmarks only (:data:`BARE_ENV`): subscribe to the run's channels as the recorder
+    does and take nothing off the bus, until stopped or until the launcher's outcome file says
+    the loop has ended. Zenoh: frames reach the session and go to zenoh's own ring of one,
+    and no Python code runs for them; CAN: the socket joins the group and is never read. No
+    log is written. What this costs the loop is the floor of any listener on the bus."""
+    from bus.settings import ZenohSettings
+
+    backend = {"discard": True} if isinstance(settings, ZenohSettings) else {}
+    subscribe = frozenset({Channel.MEAS, Channel.ACT, Channel.TELE, Channel.END})
+    outcome_file = Path(str(out) + ".outcome.json") if out else None
+    # a bound on the wait: the run's start-up, then its samples at 1,000 lockstep steps/s at least
+    from study.samples import n_samples, until_stopped
+
+    limit = cfg.run.startup_timeout_s + (3600.0 if until_stopped(cfg)
+                                         else n_samples(cfg.simulation.duration, cfg.simulation.h) / 1000.0 + 60.0)
+    with open_transport(settings, run_id, subscribe, **backend):
+        if out:
+            Path(str(out) + ".ready").write_text("ready")
+        t0 = time.monotonic()
+        while not stop["flag"] and time.monotonic() - t0 < limit:
+            if outcome_file is not None and outcome_file.exists():
+                break
+            time.sleep(0.02)
+        if on_loop_end is not None:
+            on_loop_end()
+    if out:
+        save_result_dict(out, {"status": "bare", "counts": {}, "rejected": {}, "log": None, "log_complete": False})
+    return 0
+
+
 class _Progress:
     """``<out>.progress``: frames written so far, as 8 bytes rewritten in place (the launcher
     waits for the recorder while this grows)."""
@@ -422,6 +455,9 @@ RECORDER_RING_FRAMES = 1 << 16
 RECORDER_TAKE_S = 0.005
 #: Fault injection for tests: a smaller bound on the Zenoh receive queue [frames].
 QUEUE_FRAMES_ENV = "DSTR_FAULT_RECORDER_QUEUE_FRAMES"
+#: Benchmarks only: with this environment variable set (non-empty), the recorder is a bare
+#: subscriber that takes nothing off the bus and writes no log (:func:`_run_bare`).
+BARE_ENV = "DSTR_BENCH_BARE_RECORDER"
 
 #: Receive buffer the recorder asks for on udp_multicast [bytes]. The loop's endpoints
 #: recover a lost frame by retransmission; the recorder cannot, and a 2 MiB buffer (the

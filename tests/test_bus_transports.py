@@ -274,6 +274,26 @@ def test_zenoh_bounded_receive_queue_drops_and_counts_instead_of_growing(sockdir
         open_transport(_pair("zenoh", sockdir)[0], run, frozenset({Channel.MEAS}), take_period_s=-0.1)
 
 
+def test_a_discarding_zenoh_subscriber_is_matched_and_never_hands_a_frame_to_python(sockdir):
+    """``discard=True`` (the bench's bare subscriber): the session subscribes, so a sender's
+    publisher matches it and every frame goes to it, and none reaches :meth:`recv`; the same
+    endpoint subscribed for another run is not matched (the control)."""
+    for matched in (True, False):
+        run = _run_id()
+        sa, sb = _pair("zenoh", sockdir, f"d{int(matched)}")
+        with open_transport(sa, run if matched else _run_id(), frozenset({Channel.MEAS}), discard=True) as a, \
+                open_transport(sb, run, frozenset({Channel.ACT})) as b:  # hears no MEAS itself
+            status = b._publishers[Channel.MEAS].matching_status
+            deadline = time.monotonic() + 5.0
+            while status.matching != matched and time.monotonic() < deadline:
+                time.sleep(0.01)
+                status = b._publishers[Channel.MEAS].matching_status
+            assert status.matching == matched
+            for seq in range(2000):
+                b.send(Channel.MEAS, _meas(run, seq))
+            assert a.recv(0.3) is None and a.recv(0.0) is None
+
+
 def test_zenoh_backlog_waits_in_preallocated_slots_in_order(sockdir):
     """A reader that falls behind: the first ``ring_frames - 1`` queued frames wait in the
     preallocated ring, the rest (and any frame longer than a slot) as objects of their own.

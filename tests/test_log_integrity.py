@@ -129,6 +129,24 @@ def test_a_recorder_whose_queue_overflows_drops_counts_and_says_which(seed_cfg, 
     assert p.returncode == 0, p.stderr
 
 
+def test_a_bare_recorder_costs_the_loop_nothing_but_its_subscription_and_writes_no_log(seed_cfg, tmp_path,
+                                                                                       monkeypatch):
+    """``recording.recorder.BARE_ENV`` (bench/logging_overhead.py's floor): the recorder's process
+    subscribes and takes nothing; the run completes bit for bit as without it, no log file is
+    written, and the run says the log is incomplete rather than claim one."""
+    from recording.recorder import BARE_ENV
+
+    monkeypatch.setenv(BARE_ENV, "1")
+    cfg = with_overrides(seed_cfg, transport="zenoh", duration=0.5)
+    log = tmp_path / "bare.mcap"
+    o = run(cfg, record=True, log=str(log))
+    assert o.status == "complete", (o.status, o.messages)
+    assert o.recorder["status"] == "bare" and o.log_complete is False, o.recorder
+    assert not log.exists()
+    ref = run_single(build_system(cfg))
+    assert np.array_equal(o.theta, ref.theta) and np.array_equal(o.u, ref.u)
+
+
 @pytest.mark.parametrize("how", ["parent-is-a-file", "proc"])
 def test_an_unwritable_log_path_is_bad_input_before_anything_starts(tmp_path, how):
     if how == "parent-is-a-file":

@@ -385,3 +385,21 @@ def test_the_report_scale_bench_writes_a_log_that_the_report_takes_whole(tmp_pat
     assert n == 3001 and s["samples"] == n and s["expected_samples"] == n, s
     assert not any(s["missing"].values()) and not any(s["duplicates"].values()), s
     assert s["end_status_name"] == "complete" and s["messages"]["meas"] == n, s
+
+
+def test_the_recorder_cost_bench_times_the_frames_a_run_sends(tmp_path, capsys):
+    """bench/recorder_cost.py: three frames a sample, each a valid frame of its kind, decoded,
+    formatted and written; every stage timed."""
+    import json
+
+    from bench.recorder_cost import frames, main
+    from bus.codec import Actuation, Measurement, Telemetry, decode, run_tag_for
+
+    tag = run_tag_for("20000101T000000Z-00000000")
+    fr = frames(4, tag, 0.001)
+    assert [type(decode(b, tag)) for b in fr] == [Measurement, Actuation, Telemetry] * 4
+    assert [decode(b, tag).seq for b in fr] == [k for k in range(4) for _ in range(3)]
+    assert main(["--json", "--samples", "50", "--repeat", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] == 150 and set(out["us_per_frame"]) == {"decode", "format", "write"}
+    assert all(v > 0 for v in out["us_per_frame"].values()) and out["compression"] == "zstd"
