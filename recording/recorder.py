@@ -45,7 +45,8 @@ from recording.results import load_result, save_result_dict
 from recording.seqranges import SeqRanges, count_in, missing_ranges
 
 __all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE", "STACKS_SIGNAL",
-           "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S", "BARE_ENV"]
+           "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S", "BARE_ENV",
+           "IDLE_LEAVE_LAG_S", "IDLE_ENTER_LAG_S"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
@@ -160,12 +161,10 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         with open_transport(settings, run_id, subscribe, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread only, after the transport's own threads have started: they
-            # stay at the loop's priority and keep taking frames off the bus into memory
-            # while this thread (formatting and writing, the costly part) waits for a CPU.
-            # Lower this thread only, after the transport's own threads have started: they
             # stay at the loop's priority and keep taking frames off the bus into memory while
             # this thread (formatting and writing, the costly part) waits for a CPU.
-            _lower_priority()
+            prio = _WriterPriority(realtime=cfg.run.mode == "realtime")
+            newest_ns = 0  # send_ns of the newest loop frame written: how far behind the log is
             if out:
                 Path(str(out) + ".ready").write_text("ready")
             t_start = time.monotonic()
@@ -247,6 +246,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                         else:
                             key, body = frame_json(msg, h)
                             w.write_json(key, body, rx.recv_ns, msg.send_ns, msg.seq)
+                            if msg.send_ns > newest_ns:
+                                newest_ns = msg.send_ns
                             if key == "end":
                                 seen_end = True
                             else:
@@ -255,9 +256,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     w.flush()
                     progress.update(w.frames)
                     last_flush = time.monotonic()
+                    prio.update((time.time_ns() - newest_ns) * 1e-9 if newest_ns else 0.0, draining)
                     if draining and w.frames != armed_frames:
                         faulthandler.dump_traceback_later(FINALISE_TRACE_S, exit=False)
                         armed_frames = w.frames
+            prio.update(0.0, True)  # finalising: at nice RECORDER_NICE, never starved
             if on_loop_end is not None:
                 on_loop_end()  # the loop has ended; a late signal must not kill the finalising
             # finalising writes a few records and a small result: should it ever hang, say where
@@ -430,16 +433,78 @@ SERVICE_OUTCOME_WAIT_S = 10.0
 #: (docs/realtime.md, "Where the latency goes"). The SCHED_IDLE class for every thread of it
 #: cut that p99 further, but lost frames with both CPUs busy: it starved the bus threads.
 RECORDER_NICE = 10
+#: Real time: the writing thread runs in the SCHED_IDLE class (a CPU's leftovers only) while the
+#: log keeps up with the loop, and at :data:`RECORDER_NICE` once the newest frame it wrote was
+#: sent more than :data:`IDLE_LEAVE_LAG_S` [s] ago; it goes back to SCHED_IDLE when it has caught
+#: up to within :data:`IDLE_ENTER_LAG_S` [s], and it drains and finalises the log at
+#: RECORDER_NICE. The loop's plant, bus threads and recorder share the CPUs that the isolated
+#: loop thread leaves, and at nice 10 the writing still took enough of them to put 1 ms on the
+#: Zenoh latency's p99 (docs/realtime.md, "Where the latency goes"); with both CPUs busy, a
+#: SCHED_IDLE writer alone would fall behind without bound, hence the way back. Only where the
+#: thread may leave SCHED_IDLE again (CAP_SYS_NICE, or RLIMIT_NICE allowing nice 10): elsewhere
+#: it stays at RECORDER_NICE.
+IDLE_LEAVE_LAG_S = 1.0
+IDLE_ENTER_LAG_S = 0.2
 
 
-def _lower_priority() -> None:
-    """Lower this thread (Linux: a thread's niceness is its own) by :data:`RECORDER_NICE`."""
-    import os
+class _WriterPriority:
+    """The recorder's writing thread's scheduling: :data:`RECORDER_NICE` in both modes, and in real
+    time SCHED_IDLE while the log keeps up (:data:`IDLE_LEAVE_LAG_S`). Call from that thread."""
 
-    try:
-        os.nice(RECORDER_NICE)
-    except (OSError, AttributeError) as exc:  # not permitted or not POSIX: record at normal priority
-        print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
+    def __init__(self, realtime: bool) -> None:
+        self.idle = False
+        #: times the thread left SCHED_IDLE because the log fell behind
+        self.left_idle = 0
+        try:
+            os.nice(RECORDER_NICE)  # Linux: a thread's niceness is its own
+        except (OSError, AttributeError) as exc:  # not permitted or not POSIX: normal priority
+            print(f"dstr record: warning: cannot lower priority ({exc})", file=sys.stderr)
+        self.may_idle = realtime and _may_leave_idle()
+        if self.may_idle:
+            self._set(True)
+
+    def update(self, lag_s: float, draining: bool) -> None:
+        """After a flush: ``lag_s`` [s] since the newest frame written was sent."""
+        if not self.may_idle:
+            return
+        if self.idle and (draining or lag_s > IDLE_LEAVE_LAG_S):
+            self.left_idle += 0 if draining else 1
+            self._set(False)
+        elif not self.idle and not draining and lag_s < IDLE_ENTER_LAG_S:
+            self._set(True)
+
+    def _set(self, idle: bool) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE if idle else os.SCHED_OTHER, os.sched_param(0))
+        except OSError as exc:  # cannot happen once _may_leave_idle said yes; say so, and stop trying
+            print(f"dstr record: warning: cannot change the writing thread's class ({exc})", file=sys.stderr)
+            self.may_idle = False
+            return
+        self.idle = idle
+
+
+def _may_leave_idle() -> bool:
+    """Whether a thread of this process, at its niceness, may go to SCHED_IDLE and come back to
+    SCHED_OTHER (Linux: needs CAP_SYS_NICE, or an RLIMIT_NICE that allows the niceness). Tried on a
+    thread of its own, which inherits the caller's niceness, so the caller is never left idle."""
+    import threading
+
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    ok = []
+
+    def trial() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            ok.append(True)
+        except OSError:
+            pass
+
+    t = threading.Thread(target=trial, name="dstr-sched-trial", daemon=True)
+    t.start()
+    t.join(5.0)
+    return bool(ok)
 
 
 #: Most frames the recorder's Zenoh receive queue holds [frames]: ~220 MB at ~210 B per

@@ -518,13 +518,38 @@ def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_u
 
 def test_the_recorder_lowers_only_its_writing_thread():
     """The recorder's writing thread runs at nice RECORDER_NICE; its bus threads, started before,
-    keep the loop's priority (starved, they would fill the link to the recorder and lose frames)."""
-    code = ("import os, threading; from recording.recorder import RECORDER_NICE, _lower_priority;"
+    keep the loop's priority (starved, they would fill the link to the recorder and lose frames).
+    In real time the writing thread is in SCHED_IDLE while the log keeps up, leaves it at nice
+    RECORDER_NICE when the newest frame written is older than IDLE_LEAVE_LAG_S, comes back under
+    IDLE_ENTER_LAG_S, and drains at RECORDER_NICE."""
+    code = ("import os, threading, json; from recording.recorder import RECORDER_NICE, _WriterPriority, "
+            "IDLE_LEAVE_LAG_S as L, IDLE_ENTER_LAG_S as E;"
             "ev = threading.Event(); bus = threading.Thread(target=ev.wait); bus.start();"
-            "before = os.getpriority(os.PRIO_PROCESS, 0); _lower_priority();"
-            "print(before, os.getpriority(os.PRIO_PROCESS, 0), os.getpriority(os.PRIO_PROCESS, bus.native_id),"
-            " RECORDER_NICE); ev.set()")
+            "pol = lambda: os.sched_getscheduler(0); nice = lambda: os.getpriority(os.PRIO_PROCESS, 0);"
+            "before = nice(); out = {'before': before, 'nice': RECORDER_NICE};"
+            "lock = _WriterPriority(realtime=False); out['lockstep'] = [pol(), nice(), lock.may_idle];"
+            "rt = _WriterPriority(realtime=True); out['may_idle'] = rt.may_idle; out['rt'] = [pol()];"
+            "rt.update(0.5 * (L + E), False); out['rt'].append(pol());"
+            "rt.update(2 * L, False); out['rt'].append(pol()); out['nice_out'] = nice();"
+            "rt.update(0.5 * (L + E), False); out['rt'].append(pol());"
+            "rt.update(0.5 * E, False); out['rt'].append(pol());"
+            "rt.update(0.0, True); out['rt'].append(pol()); out['left'] = rt.left_idle;"
+            "out['bus'] = [os.sched_getscheduler(bus.native_id), os.getpriority(os.PRIO_PROCESS, bus.native_id)];"
+            "ev.set(); print(json.dumps(out))")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    before, writer, bus, nice = (int(v) for v in p.stdout.split())
-    assert writer == min(before + nice, 19) and bus == before, p.stdout
+    out = json.loads(p.stdout)
+    before, nice = out["before"], out["nice"]
+    # the lockstep writer: nice RECORDER_NICE, never SCHED_IDLE; the second one adds to the first
+    assert out["lockstep"] == [os.SCHED_OTHER, min(before + nice, 19), False], out
+    assert out["bus"] == [os.SCHED_OTHER, before], out
+    if os.geteuid() == 0:  # root may leave SCHED_IDLE again, so the real-time writer uses it
+        assert out["may_idle"] is True, out
+    if out["may_idle"]:
+        idle, other = os.SCHED_IDLE, os.SCHED_OTHER
+        # idle; stays between the thresholds; leaves past L (its niceness kept); hysteresis; back
+        # under E; drains outside SCHED_IDLE
+        assert out["rt"] == [idle, idle, other, other, idle, other], out
+        assert out["nice_out"] == min(before + 2 * nice, 19) and out["left"] == 1, out
+    else:
+        assert out["rt"] == [os.SCHED_OTHER] * 6, out
