@@ -46,7 +46,7 @@ from recording.seqranges import SeqRanges, count_in, missing_ranges
 
 __all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAIN_MAX_S", "RECORDER_NICE", "STACKS_SIGNAL",
            "STOP_GRACE_S", "SERVICE_OUTCOME_WAIT_S", "BARE_ENV",
-           "IDLE_LEAVE_LAG_S", "IDLE_ENTER_LAG_S"]
+           "IDLE_LEAVE_LAG_S", "IDLE_ENTER_LAG_S", "RECORDER_BUS_NICE"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
 
@@ -445,11 +445,21 @@ RECORDER_NICE = 10
 #: it stays at RECORDER_NICE.
 IDLE_LEAVE_LAG_S = 1.0
 IDLE_ENTER_LAG_S = 0.2
+#: Real time: niceness the recorder's other threads (its transport's: Zenoh's runtime threads and
+#: the taker) add to theirs. They only move frames from the bus into the recorder's queue, and
+#: they wake for every frame on the CPUs the plant and the loop's own bus threads use, where at
+#: the loop's priority they lengthened the Zenoh latency's tail (docs/realtime.md). Not
+#: SCHED_IDLE, nor as low as the writer: with both CPUs busy, a nice 5 thread still gets about a
+#: quarter of one, many times what moving 3,000 frames a second takes, so the link to the
+#: recorder never fills (with SCHED_IDLE it did, and frames were lost).
+RECORDER_BUS_NICE = 5
 
 
 class _WriterPriority:
     """The recorder's writing thread's scheduling: :data:`RECORDER_NICE` in both modes, and in real
-    time SCHED_IDLE while the log keeps up (:data:`IDLE_LEAVE_LAG_S`). Call from that thread."""
+    time SCHED_IDLE while the log keeps up (:data:`IDLE_LEAVE_LAG_S`), with the process's other
+    threads at :data:`RECORDER_BUS_NICE`. Make it from the writing thread, after the transport
+    has started its threads."""
 
     def __init__(self, realtime: bool) -> None:
         self.idle = False
@@ -462,6 +472,8 @@ class _WriterPriority:
         self.may_idle = realtime and _may_leave_idle()
         if self.may_idle:
             self._set(True)
+        if realtime:
+            _lower_other_threads(RECORDER_BUS_NICE)
 
     def update(self, lag_s: float, draining: bool) -> None:
         """After a flush: ``lag_s`` [s] since the newest frame written was sent."""
@@ -481,6 +493,25 @@ class _WriterPriority:
             self.may_idle = False
             return
         self.idle = idle
+
+
+def _lower_other_threads(nice: int) -> None:
+    """Add ``nice`` to the niceness of every other thread of this process (the transport's, started
+    before): Linux only, best effort (a thread that ended meanwhile is skipped)."""
+    import threading
+
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + nice, 19))
+        except OSError:
+            pass
 
 
 def _may_leave_idle() -> bool:

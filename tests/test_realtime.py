@@ -517,17 +517,20 @@ def test_the_report_of_a_realtime_log_pairs_each_cycle_with_the_measurement_it_u
 
 
 def test_the_recorder_lowers_only_its_writing_thread():
-    """The recorder's writing thread runs at nice RECORDER_NICE; its bus threads, started before,
-    keep the loop's priority (starved, they would fill the link to the recorder and lose frames).
-    In real time the writing thread is in SCHED_IDLE while the log keeps up, leaves it at nice
-    RECORDER_NICE when the newest frame written is older than IDLE_LEAVE_LAG_S, comes back under
+    """The recorder's writing thread runs at nice RECORDER_NICE; in lockstep its bus threads, started
+    before, keep the loop's priority, and in real time they run at nice RECORDER_BUS_NICE, never in
+    SCHED_IDLE (starved, they would fill the link to the recorder and lose frames). In real time
+    the writing thread is in SCHED_IDLE while the log keeps up, leaves it at nice RECORDER_NICE
+    when the newest frame written is older than IDLE_LEAVE_LAG_S, comes back under
     IDLE_ENTER_LAG_S, and drains at RECORDER_NICE."""
     code = ("import os, threading, json; from recording.recorder import RECORDER_NICE, _WriterPriority, "
-            "IDLE_LEAVE_LAG_S as L, IDLE_ENTER_LAG_S as E;"
+            "IDLE_LEAVE_LAG_S as L, IDLE_ENTER_LAG_S as E, RECORDER_BUS_NICE as B;"
             "ev = threading.Event(); bus = threading.Thread(target=ev.wait); bus.start();"
             "pol = lambda: os.sched_getscheduler(0); nice = lambda: os.getpriority(os.PRIO_PROCESS, 0);"
             "before = nice(); out = {'before': before, 'nice': RECORDER_NICE};"
             "lock = _WriterPriority(realtime=False); out['lockstep'] = [pol(), nice(), lock.may_idle];"
+            "out['bus_lockstep'] = [os.sched_getscheduler(bus.native_id), os.getpriority(os.PRIO_PROCESS, bus.native_id)];"
+            "out['bus_nice'] = B;"
             "rt = _WriterPriority(realtime=True); out['may_idle'] = rt.may_idle; out['rt'] = [pol()];"
             "rt.update(0.5 * (L + E), False); out['rt'].append(pol());"
             "rt.update(2 * L, False); out['rt'].append(pol()); out['nice_out'] = nice();"
@@ -542,7 +545,8 @@ def test_the_recorder_lowers_only_its_writing_thread():
     before, nice = out["before"], out["nice"]
     # the lockstep writer: nice RECORDER_NICE, never SCHED_IDLE; the second one adds to the first
     assert out["lockstep"] == [os.SCHED_OTHER, min(before + nice, 19), False], out
-    assert out["bus"] == [os.SCHED_OTHER, before], out
+    assert out["bus_lockstep"] == [os.SCHED_OTHER, before], out
+    assert out["bus"] == [os.SCHED_OTHER, min(before + out["bus_nice"], 19)], out  # real time: lowered, not idle
     if os.geteuid() == 0:  # root may leave SCHED_IDLE again, so the real-time writer uses it
         assert out["may_idle"] is True, out
     if out["may_idle"]:
