@@ -161,7 +161,8 @@ class LogWriter:
         self._attachments = bool(attachments)
         self._w = Writer(self._f, chunk_size=chunk_size, compression=kinds[compression], index_types=index_types)
         self._compression = kinds[compression]
-        self._none = CompressionType.NONE
+        #: the writer's own compressor for this kind, for the trial of a chunk closed early
+        self._trial = _chunk_compressor(compression)
         #: True when the chunk index is spooled to disk (the mcap writer allowed it)
         self.index_spooled = spool_index and _spool_chunk_index(self._w)
         self._closed = False
@@ -281,22 +282,23 @@ class LogWriter:
         chunk twice, a few times a second; full chunks, closed by the writer, are compressed
         once, as configured. An mcap whose writer keeps its chunk elsewhere is left as it is.
         """
+        from mcap.writer import CompressionType
+
         w = self._w
         cb = getattr(w, "_Writer__chunk_builder", None)
         buf = getattr(getattr(cb, "record_writer", None), "_buffer", None)
-        if self._compression == self._none or not hasattr(w, "_Writer__compression") or buf is None \
-                or not cb.num_messages:
+        if self._trial is None or not hasattr(w, "_Writer__compression") or buf is None or not cb.num_messages:
             yield
             return
         data = buf.getbuffer()
         try:
-            gain = len(_compress(self._compression, data)) < data.nbytes
+            gain = len(self._trial(data)) < data.nbytes
         finally:
             data.release()
         if gain:
             yield
             return
-        w._Writer__compression = self._none
+        w._Writer__compression = CompressionType.NONE
         try:
             yield
         finally:
@@ -320,17 +322,18 @@ class LogWriter:
         self.close()
 
 
-def _compress(kind, data) -> bytes:
-    """``data`` compressed as the mcap writer compresses a chunk of ``kind`` (zstd or lz4)."""
-    from mcap.writer import CompressionType
-
-    if kind == CompressionType.ZSTD:
+def _chunk_compressor(compression: str):
+    """The function the mcap writer compresses a chunk with for ``compression`` ("zstd", "lz4"),
+    or None for "none"."""
+    if compression == "zstd":
         import zstandard
 
-        return zstandard.compress(data)
-    import lz4.frame
+        return zstandard.compress
+    if compression == "lz4":
+        import lz4.frame
 
-    return lz4.frame.compress(data)
+        return lz4.frame.compress
+    return None
 
 
 class _DiskGuard:

@@ -49,6 +49,8 @@ __all__ = ["run_recorder", "frame_json", "read_progress", "DRAIN_QUIET_S", "DRAI
            "IDLE_LEAVE_LAG_S", "IDLE_ENTER_LAG_S", "RECORDER_BUS_NICE"]
 
 _CHANNEL_OF = {Measurement: Channel.MEAS, Actuation: Channel.ACT, Telemetry: Channel.TELE, End: Channel.END}
+#: the channels a recorder subscribes to: every kind of frame the loop sends
+_SUBSCRIBE = frozenset(_CHANNEL_OF.values())
 
 
 # The JSON of ``json.dumps`` on the body dict (fields in the schemas' order), formatted in one step: %r of a
@@ -134,7 +136,6 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         w.write("rejected", {"reason": reason, "channel": rx.channel.value, "length": len(rx.data),
                              "hex": bytes(rx.data).hex()}, rx.recv_ns, rx.recv_ns, 0)
 
-    subscribe = frozenset({Channel.MEAS, Channel.ACT, Channel.TELE, Channel.END})
     idle_limit = max(3.0 * cfg.run.peer_timeout_s, 10.0)
     progress = _Progress(out)
     outcome_file = Path(str(out) + ".outcome.json") if out else None
@@ -158,11 +159,11 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         # 22 s of 1 kHz) keeps a backlog out of its memory's high-water mark
         backend = ({"queue_frames": cap, "ring_frames": RECORDER_RING_FRAMES, "take_period_s": RECORDER_TAKE_S}
                    if isinstance(settings, ZenohSettings) else {})
-        with open_transport(settings, run_id, subscribe, **backend) as tr:
+        with open_transport(settings, run_id, _SUBSCRIBE, **backend) as tr:
             _widen_receive_buffer(tr)
-            # Lower this thread only, after the transport's own threads have started: they
-            # stay at the loop's priority and keep taking frames off the bus into memory while
-            # this thread (formatting and writing, the costly part) waits for a CPU.
+            # Lower this thread, after the transport's own threads have started: they keep taking
+            # frames off the bus into memory (in real time a little below the loop's priority)
+            # while this thread (formatting and writing, the costly part) waits for a CPU.
             prio = _WriterPriority(realtime=cfg.run.mode == "realtime")
             newest_ns = 0  # send_ns of the newest loop frame written: how far behind the log is
             if out:
@@ -314,14 +315,13 @@ def _run_bare(cfg, settings, run_id: str, out: str | None, stop: dict, on_loop_e
     from bus.settings import ZenohSettings
 
     backend = {"discard": True} if isinstance(settings, ZenohSettings) else {}
-    subscribe = frozenset({Channel.MEAS, Channel.ACT, Channel.TELE, Channel.END})
     outcome_file = Path(str(out) + ".outcome.json") if out else None
     # a bound on the wait: the run's start-up, then its samples at 1,000 lockstep steps/s at least
     from study.samples import n_samples, until_stopped
 
     limit = cfg.run.startup_timeout_s + (3600.0 if until_stopped(cfg)
                                          else n_samples(cfg.simulation.duration, cfg.simulation.h) / 1000.0 + 60.0)
-    with open_transport(settings, run_id, subscribe, **backend):
+    with open_transport(settings, run_id, _SUBSCRIBE, **backend):
         if out:
             Path(str(out) + ".ready").write_text("ready")
         t0 = time.monotonic()
@@ -426,12 +426,9 @@ SERVICE_OUTCOME_WAIT_S = 10.0
 #: stays off the control loop in CPU too: when the loop's processes and the recorder want a core
 #: at once, the loop gets it (a nice 10 thread weighs ~1/9 of a nice 0 one in CFS); the recorder
 #: catches up from its receive queue (Zenoh: in memory; CAN: a 32 MiB socket buffer) while the loop
-#: waits on the bus. Its bus threads keep the loop's priority: they only move frames into that
-#: queue, and a bus thread starved of the CPU would fill the link to it and lose frames. In real
-#: time, at the loop's priority, its writing delayed the loop's bus threads on the CPUs they share
-#: (run.isolate_cpu keeps only the loop thread apart), and the Zenoh latency's p99 with them
-#: (docs/realtime.md, "Where the latency goes"). The SCHED_IDLE class for every thread of it
-#: cut that p99 further, but lost frames with both CPUs busy: it starved the bus threads.
+#: waits on the bus. In lockstep its bus threads keep the loop's priority (in real time see
+#: :data:`RECORDER_BUS_NICE`): they only move frames into that queue, and a bus thread starved of
+#: the CPU would fill the link to it and lose frames.
 RECORDER_NICE = 10
 #: Real time: the writing thread runs in the SCHED_IDLE class (a CPU's leftovers only) while the
 #: log keeps up with the loop, and at :data:`RECORDER_NICE` once the newest frame it wrote was
@@ -480,7 +477,8 @@ class _WriterPriority:
         if not self.may_idle:
             return
         if self.idle and (draining or lag_s > IDLE_LEAVE_LAG_S):
-            self.left_idle += 0 if draining else 1
+            if not draining:
+                self.left_idle += 1
             self._set(False)
         elif not self.idle and not draining and lag_s < IDLE_ENTER_LAG_S:
             self._set(True)

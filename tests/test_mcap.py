@@ -217,9 +217,8 @@ def test_a_chunk_that_compression_would_not_shrink_is_stored_uncompressed(tmp_pa
     per chunk), every chunk that compression shrinks is compressed, and every message reads back."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Chunk
-    from mcap.writer import CompressionType
 
-    from recording.mcaplog import LogWriter, _compress
+    from recording.mcaplog import LogWriter, _chunk_compressor
 
     path = tmp_path / f"{compression}.mcap"
     w = LogWriter(path, chunk_size=4096, compression=compression, attachments=False)
@@ -229,7 +228,7 @@ def test_a_chunk_that_compression_would_not_shrink_is_stored_uncompressed(tmp_pa
     w.flush()
     w.write_json("end", b'{"seq": 400, "status": 0, "send_ns": 7}', 9000, 9000, 400)  # alone in the last chunk
     w.close()
-    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    compress = _chunk_compressor(compression)
     with open(path, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
         assert len(chunks) > 3
@@ -238,7 +237,7 @@ def test_a_chunk_that_compression_would_not_shrink_is_stored_uncompressed(tmp_pa
             chunk = Chunk.read(ReadDataStream(f))
             records = chunk.data if c.compression == "" else None
             if records is not None:  # stored as is: compressing would not have made it smaller
-                assert len(_compress(kind, records)) >= len(records), c
+                assert len(compress(records)) >= len(records), c
             else:
                 assert c.compression == compression and c.compressed_size < c.uncompressed_size, c
     assert chunks[0].compression == compression
