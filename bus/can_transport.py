@@ -38,6 +38,7 @@ import time
 import can
 
 from bus.canids import ACTUATION_ID, END_ID, MEASUREMENT_ID, TELEMETRY_ID
+from bus.classic import CLASSIC_IDS
 from bus.errors import TransportConfigError, TransportError
 from bus.settings import CanSettings
 from bus.transport import Channel, Received, Transport, channel_index
@@ -122,15 +123,22 @@ class CanTransport(Transport):
     wait : {"block", "park", "spin"}
         "spin" polls the socket with a zero timeout; "park" is "block" (the reader already
         sleeps in the socket itself: no thread of ours on the delivery path).
+    classic : bool
+        Classic CAN frames (8 bytes, no FD, no bit-rate switch) on the classic ids
+        (:data:`bus.classic.CLASSIC_IDS`): the transport under the classic profile's wrapper.
     """
 
     CAN_SPIN = True
 
     def __init__(self, settings: CanSettings, run_id: str,
-                 subscribe: frozenset[Channel], wait: str = "block") -> None:
+                 subscribe: frozenset[Channel], wait: str = "block", classic: bool = False) -> None:
         super().__init__(run_id, subscribe, wait)
         self.settings = settings
-        self._ids = frozenset(CAN_ID_BY_CHANNEL[c] for c in self.subscribe)
+        self.classic = bool(classic)
+        self._id_of = CLASSIC_IDS if self.classic else _CAN_ID_BY_INDEX
+        self._channel_of = {i: c for i, c in zip(self._id_of, Channel)}
+        self._ids = frozenset(self._id_of[channel_index(c)] for c in self.subscribe)
+        self._fd = not self.classic
         self._bus: can.BusABC | None = None
 
     def _open(self) -> None:
@@ -182,9 +190,10 @@ class CanTransport(Transport):
             bus.shutdown()
 
     def _send(self, channel: Channel, data) -> None:
+        fd = self._fd
         msg = can.Message(
-            arbitration_id=_CAN_ID_BY_INDEX[channel_index(channel)], data=bytes(data),
-            is_fd=True, bitrate_switch=True, is_extended_id=False,
+            arbitration_id=self._id_of[channel_index(channel)], data=bytes(data),
+            is_fd=fd, bitrate_switch=fd, is_extended_id=False,
         )
         try:
             self._bus.send(msg, timeout=_SEND_TIMEOUT_S)
@@ -192,7 +201,7 @@ class CanTransport(Transport):
             raise TransportError(f"CAN send on {channel.value} failed: {exc}") from exc
 
     def _recv(self, timeout: float) -> Received | None:
-        bus, ids = self._bus, self._ids
+        bus, ids, channel_of = self._bus, self._ids, self._channel_of
         deadline = time.monotonic() + timeout
         remaining = timeout
         while True:
@@ -204,7 +213,7 @@ class CanTransport(Transport):
                 return None
             recv_ns = time.time_ns()
             if msg.arbitration_id in ids and not msg.is_extended_id:
-                return Received(CHANNEL_BY_CAN_ID[msg.arbitration_id], bytes(msg.data), recv_ns)
+                return Received(channel_of[msg.arbitration_id], bytes(msg.data), recv_ns)
             # Not ours (e.g. our own frame): keep reading within the budget;
             # at 0 s left this still drains frames already queued.
             remaining = max(0.0, deadline - time.monotonic())

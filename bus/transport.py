@@ -314,6 +314,15 @@ class Transport(abc.ABC):
             else:
                 self._aside.append(rx)
 
+    def frame_counters(self) -> dict:
+        """Frames the wire profile refused or clamped, by reason (the classic profile's
+        :class:`bus.classic_transport.ClassicTransport`; none for fd64)."""
+        return {}
+
+    def take_rejected(self) -> list:
+        """The frames the wire profile refused since the last call, ``(Received, reason)``."""
+        return []
+
     def __enter__(self) -> "Transport":
         return self.open()
 
@@ -345,9 +354,13 @@ _BACKENDS = (
 )
 
 
+# The classic profile's wrapper (bus.classic_transport), imported only when chosen.
+_CLASSIC = ("bus.classic_transport", "ClassicTransport")
+
+
 def open_transport(
     settings: "TransportSettings", run_id: str, subscribe: frozenset[Channel], wait: str = "block",
-    **backend: object,
+    *, profile: str = "fd64", h: float | None = None, **backend: object,
 ) -> Transport:
     """Build (but do not open) the transport chosen by the settings type.
 
@@ -361,6 +374,11 @@ def open_transport(
         Channels to receive.
     wait : {"block", "park", "spin"}
         How :meth:`Transport.recv` waits (module doc).
+    profile : {"fd64", "classic"}
+        The wire profile (``[wire] profile``): "classic" wraps the backend in
+        :class:`bus.classic_transport.ClassicTransport` (CAN: classic frames on the classic ids).
+    h : float, optional
+        Sample period [s]; required by "classic" (receivers rebuild sample times from it).
     **backend
         Options of the chosen backend only (e.g. Zenoh's ``queue_frames``).
 
@@ -370,8 +388,19 @@ def open_transport(
         A transport in the "new" state; use it as a context manager or call
         :meth:`Transport.open`.
     """
+    if profile not in ("fd64", "classic"):
+        raise TransportConfigError(f"profile: must be fd64 or classic, got {profile!r}")
+    classic = profile == "classic"
+    if classic:
+        if h is None or not (h > 0.0 and math.isfinite(h)):
+            raise TransportConfigError(f"h: the classic profile needs the sample period (> 0 s), got {h!r}")
+        if isinstance(settings, CanSettings):
+            backend = {**backend, "classic": True}
     for settings_type, module_name, class_name in _BACKENDS:
         if isinstance(settings, settings_type):
             module = importlib.import_module(module_name)
-            return getattr(module, class_name)(settings, run_id, subscribe, wait, **backend)
+            tr = getattr(module, class_name)(settings, run_id, subscribe, wait, **backend)
+            if classic:  # imported like a backend: only when chosen
+                return getattr(importlib.import_module(_CLASSIC[0]), _CLASSIC[1])(tr, h)
+            return tr
     raise TransportConfigError(f"settings: unsupported type {type(settings).__name__}")

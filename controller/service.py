@@ -431,5 +431,5 @@ class ControllerService:
         end = self._rows_end
         arrays = [unroll(a, end)[0] for a in (self.r, self.xm, self.theta, self.u, self.x, self.meas_send_ns,
                                                self.meas_recv_ns, self.act_send_ns, self.step_ns)]
-        return ControllerResult(self.status, self.k_next, *arrays, dict(self.counters), self.message,
+        return ControllerResult(self.status, self.k_next, *arrays, {**self.counters, **self.transport.frame_counters()}, self.message,
                                 self.dup_answers, self.detect_ns, unroll(self.r, end)[1], self.held)

@@ -45,6 +45,8 @@ __all__ = [
     "ZenohConfig",
     "CanConfig",
     "TransportConfig",
+    "WireConfig",
+    "WIRE_PROFILES",
     "RunConfig",
     "SweepConfig",
     "Config",
@@ -72,6 +74,8 @@ __all__ = [
 ]
 
 TRANSPORTS = ("zenoh", "can", "inproc")
+#: values of ``wire.profile`` (the same as :data:`bus.classic.PROFILES`; a test checks)
+WIRE_PROFILES = ("fd64", "classic")
 MODES = ("lockstep", "realtime")
 
 #: Float keys whose meaning needs +inf. Every other float must be finite (NaN and -inf never
@@ -360,6 +364,16 @@ class CanConfig:
 
 
 @dataclass(frozen=True)
+class WireConfig:
+    """What a frame carries: ``"fd64"`` (one CAN FD frame of float64 values and timestamps per
+    message) or ``"classic"`` (8-byte classic CAN frames of scaled int16 signals, a rolling
+    counter and a CRC-8; :mod:`bus.classic`). The classic profile quantises the measured states
+    and the input at its DBC factors: they are the run's sensor and actuator quanta."""
+
+    profile: str = "fd64"
+
+
+@dataclass(frozen=True)
 class TransportConfig:
     """Which transport carries the loop, and each backend's settings."""
 
@@ -453,6 +467,7 @@ class Config:
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
+    wire: WireConfig = field(default_factory=WireConfig)
     run: RunConfig = field(default_factory=RunConfig)
     log: LogConfig = field(default_factory=LogConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
@@ -993,10 +1008,45 @@ def _validate_effects(cfg: Config) -> None:
     if loses and math.isinf(s.duration):
         raise ConfigError("[network] loss needs a finite simulation.duration: the log accounts for every lost "
                           "frame (its realised effects, one row per sample), which a run until stopped has no end for")
+    _validate_wire(cfg)
     if cfg.run.mode == "realtime" and network_on:
         raise ConfigError("run.mode = 'realtime' runs on the real bus, whose jitter and loss are the real ones: "
                           "[network] jitter, loss and trace are for lockstep and in-process runs (remove them, "
                           "or use run.mode = 'lockstep')")
+
+
+def _multiple(v: float, q: float) -> bool:
+    """Is ``v`` an integer multiple of ``q`` (exactly, in floating point)?"""
+    return math.isfinite(v) and v == q * round(v / q)
+
+
+def _validate_wire(cfg: Config) -> None:
+    """``[wire]``: the classic profile's quanta are its DBC factors (module doc of bus.classic),
+    so the sensor and actuator quanta a config gives must agree with them."""
+    w = cfg.wire
+    if w.profile not in WIRE_PROFILES:
+        raise ConfigError(f"wire.profile must be one of {', '.join(repr(p) for p in WIRE_PROFILES)}, got {w.profile!r}")
+    if w.profile != "classic":
+        return
+    from bus.classic import FACTOR_U, FACTOR_X
+
+    if cfg.run.mode == "realtime":
+        raise ConfigError("wire.profile = 'classic' runs in lockstep (and in process): its frames carry no "
+                          "timestamps, which a real-time run's latency accounting needs (use wire.profile = 'fd64' "
+                          "for run.mode = 'realtime')")
+    for i, q in enumerate(cfg.sensor.quantum):
+        if q != 0.0 and not (q >= FACTOR_X and _multiple(q, FACTOR_X)):
+            raise ConfigError(f"sensor.quantum[{i}] = {q!r} with wire.profile = 'classic' must be 0 (the wire's "
+                              f"factor, {FACTOR_X!r}, applies) or an integer multiple of that factor")
+    a = cfg.actuator
+    if a.quantum not in (0.0, FACTOR_U):
+        raise ConfigError(f"actuator.quantum = {a.quantum!r} with wire.profile = 'classic' must be 0 or the wire's "
+                          f"factor {FACTOR_U!r}: the input is quantised on the wire first, and a coarser quantum "
+                          "after it would round twice")
+    for key, v in (("actuator.u_min", a.u_min), ("actuator.u_max", a.u_max)):
+        if math.isfinite(v) and not _multiple(v, FACTOR_U):
+            raise ConfigError(f"{key} = {v!r} with wire.profile = 'classic' must be a multiple of the wire's factor "
+                              f"{FACTOR_U!r} (the applied input travels on the wire in counts of it), or infinite")
 
 
 def require_finite_duration(cfg: Config, command: str) -> None:

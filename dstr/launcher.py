@@ -285,8 +285,9 @@ def _run_inproc(cfg: Config, run_id: str) -> tuple[dict, dict, dict]:
     s = InprocSettings(hub_name="dstr-inproc")
     results: dict = {}
     stopped: dict = {}
-    with open_transport(s, run_id, subscriptions("controller", cfg.run.mode)) as tc, \
-            open_transport(s, run_id, subscriptions("plant", cfg.run.mode)) as tp:
+    wire = {"profile": cfg.wire.profile, "h": cfg.simulation.h}
+    with open_transport(s, run_id, subscriptions("controller", cfg.run.mode), **wire) as tc, \
+            open_transport(s, run_id, subscriptions("plant", cfg.run.mode), **wire) as tp:
         ctrl = make_controller_service(cfg, tc, run_id)
         plant = make_plant_service(cfg, tp, run_id)
         ctrl.warm_up()  # compiled before either thread starts its loop

@@ -169,19 +169,30 @@ class Effects:
 
 def effects_from_config(cfg) -> Effects:
     """The :class:`Effects` of a config's ``[network]``, ``[sensor]``, ``[actuator]``,
-    ``[disturbance]`` and ``[plant.actuator_dynamics]`` (read by attribute; validated)."""
+    ``[disturbance]`` and ``[plant.actuator_dynamics]`` (read by attribute; validated), with
+    ``wire.profile = "classic"``'s quanta and input range (:mod:`bus.classic`) in place of
+    unset ones."""
     nw = cfg.network
 
     def loss(c) -> Loss:
         return Loss(c.p, c.p_gb, c.p_bg, c.loss_good, c.loss_bad)
 
     d, a, ad = cfg.disturbance, cfg.actuator, cfg.plant.actuator_dynamics
+    sq = tuple(float(v) for v in cfg.sensor.quantum)
+    uq, u_min, u_max = float(a.quantum), float(a.u_min), float(a.u_max)
+    if cfg.wire.profile == "classic":
+        # the classic wire carries states and input in counts of its DBC factors, clamped to
+        # +-32767 counts: the same quantiser (and, for the input, saturation) as these effects
+        from bus.classic import FACTOR_U, FACTOR_X, INT_MAX
+
+        sq = tuple(q if q > 0.0 else FACTOR_X for q in sq)
+        uq = FACTOR_U
+        u_min, u_max = max(u_min, -INT_MAX * FACTOR_U), min(u_max, INT_MAX * FACTOR_U)
     return Effects(
         seed=int(nw.seed), jitter_max=float(nw.jitter_max) if nw.jitter == "uniform" else 0.0,
         meas_loss=loss(nw.meas_loss), act_loss=loss(nw.act_loss),
         noise_sigma=tuple(float(v) for v in cfg.sensor.noise_sigma),
-        sensor_quantum=tuple(float(v) for v in cfg.sensor.quantum),
-        u_quantum=float(a.quantum), u_min=float(a.u_min), u_max=float(a.u_max),
+        sensor_quantum=sq, u_quantum=uq, u_min=u_min, u_max=u_max,
         d0=float(d.d0), d1=float(d.d1), w_d=float(d.w_d), phase=float(d.phase),
         wa=float(ad.wa), za=float(ad.za),
     )

@@ -305,5 +305,5 @@ class PlantService:
         u, _ = unroll(self.u, rows_end)
         ms, _ = unroll(self.meas_send_ns, rows_end)
         ar, _ = unroll(self.act_recv_ns, rows_end)
-        return PlantResult(status, steps, x, u, ms, ar, wall, retx, dict(self.counters), message, safe,
+        return PlantResult(status, steps, x, u, ms, ar, wall, retx, {**self.counters, **self.transport.frame_counters()}, message, safe,
                            self.detect_ns, meas_sent, first, p.counters())

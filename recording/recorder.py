@@ -149,7 +149,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         # 22 s of 1 kHz) keeps a backlog out of its memory's high-water mark
         backend = ({"queue_frames": cap, "ring_frames": RECORDER_RING_FRAMES, "take_period_s": RECORDER_TAKE_S}
                    if isinstance(settings, ZenohSettings) else {})
-        with open_transport(settings, run_id, _SUBSCRIBE, **backend) as tr:
+        with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=h, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread, after the transport's own threads have started: they keep taking
             # frames off the bus into memory (in real time a little below the loop's priority)
@@ -203,6 +203,8 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
                     print("dstr record: no frame received; closing the log", file=sys.stderr)
                     break
                 rx = tr.recv(0.02)
+                for bad, reason in tr.take_rejected():  # frames the classic profile's wrapper refused
+                    reject(bad, reason)
                 if rx is None:
                     # an empty poll: nothing is queued. Only now may quiet time close the log, so a
                     # recorder that was off the CPU for a while reads its backlog before it decides.
@@ -311,7 +313,7 @@ def _run_bare(cfg, settings, run_id: str, out: str | None, stop: dict, on_loop_e
 
     limit = cfg.run.startup_timeout_s + (3600.0 if until_stopped(cfg)
                                          else n_samples(cfg.simulation.duration, cfg.simulation.h) / 1000.0 + 60.0)
-    with open_transport(settings, run_id, _SUBSCRIBE, **backend):
+    with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=cfg.simulation.h, **backend):
         if out:
             Path(str(out) + ".ready").write_text("ready")
         t0 = time.monotonic()
@@ -555,11 +557,8 @@ RECORDER_RCVBUF_BYTES = 256 << 20
 def _widen_receive_buffer(tr) -> int | None:
     """Grow the recorder's CAN socket buffer (udp_multicast or socketcan) as far as permitted;
     returns the size the kernel reports, or None when not applicable."""
-    from bus.can_transport import CanTransport
-
-    if not isinstance(tr, CanTransport):
-        return None
-    return tr.widen_receive_buffer(RECORDER_RCVBUF_BYTES)
+    widen = getattr(tr, "widen_receive_buffer", None)  # a CAN endpoint, or the classic profile over one
+    return widen(RECORDER_RCVBUF_BYTES) if widen is not None else None
 
 
 def _store_outcome(w: LogWriter, out: str | None) -> None:

@@ -11,9 +11,15 @@ from recording.logread import LogArrays, LogData
 from study.metrics import closed_loop_metrics
 from study.system import build_system
 
-__all__ = ["latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
+__all__ = ["CLASSIC_LATENCY_NOTE", "latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
            "PLOT_COLUMNS", "END_STATUS_NAMES", "CSV_BLOCK", "hop_series", "match_applied", "sample_times",
            "HOPS_LOCKSTEP", "HOPS_REALTIME"]
+
+
+#: What the report says of the hop latencies of a classic-profile log (wire.profile = "classic").
+CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so the hops are not measured (only the "
+                        "controller's step time, in whole us); the gains, model and input in this log are the wire's "
+                        "quantised values")
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -210,6 +216,10 @@ def report_log(L: LogData, a: LogArrays, cfg, path, applied: dict | None = None)
         summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                         "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
                         "latency": _hops(a, applied, cfg.simulation.h)})
+        if cfg.wire.profile == "classic":
+            # the classic frames carry no send or receive times: only the controller's step time
+            summary["latency"] = {k: v for k, v in summary["latency"].items() if k == "controller_step"}
+            summary["latency_note"] = CLASSIC_LATENCY_NOTE
         if a.cycle is not None:
             summary["cycles_not_stepped"] = len(a.not_stepped)
         if sys_.N is not None and a.n < sys_.N + 1:
@@ -477,6 +487,8 @@ def report_text(s: dict) -> str:
         lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
                   "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),
                   "  Max sampled increase of V: " + ("n/a" if s["max_dV"] is None else f"{s['max_dV']:.6e}")]
+        if s.get("latency_note"):
+            lines.append(f"  {s['latency_note']}")
         for hop, st in s["latency"].items():
             if st["n"]:
                 lines.append(f"  latency {hop:<24} p50 {st['p50_s'] * 1e6:8.1f} us  p99 {st['p99_s'] * 1e6:8.1f} us"
