@@ -382,3 +382,86 @@ def test_frames_sent_with_cansend_are_rejected_and_counted_like_any_other(seed_c
     logged = {r["hex"] for r in rejected}
     for frame, _, _ in box["sent"]:  # the recorder hears both ids
         assert frame.split("#", 1)[1].removeprefix("#1").lower() in logged, (frame, rejected)
+
+
+def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_see_it(seed_cfg, tmp_path):
+    """``[wire] profile = "classic"`` on vcan0: candump captures 8-byte classic frames (no FD) on
+    0x210..0x240 only; cantools decodes each with ``bus/dstr.dbc`` to the values the run's log
+    holds for that sample (the counter is the sample number's low 6 bits); the run equals the
+    in-process run with the wire's quanta and the same profile over udp_multicast, with ``==``;
+    and a frame typed with cansend whose CRC is wrong is refused, counted and logged."""
+    import subprocess
+    import time
+
+    from bus import codec
+    from bus.classic import CLASSIC_IDS, COUNTER_MOD, ClassicEncoder
+    from bus.dbc import load_dbc
+    from dstr.config import WireConfig
+    from recording.logread import read_log
+    from tests.test_faults import _wait_for_log
+
+    _, cansend = _can_utils()
+    dump = _Candump(tmp_path / "classic.candump")
+    cfg = dataclasses.replace(vcan_cfg(seed_cfg, duration=2.0, log_dir=str(tmp_path)), wire=WireConfig("classic"))
+    log = tmp_path / "classic.mcap"
+    box: dict = {}
+
+    def on_plan(run_id, plan):
+        tag = codec.run_tag_for(run_id)
+        (m,) = ClassicEncoder(tag).encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag, 3, 0, 0.003,
+                                                                           0.1, 0.2, 0.0))
+        box["bad"] = m[:7] + bytes((m[7] ^ 0xFF,))
+
+    def on_spawn(role, proc):
+        if role != "plant":
+            return
+
+        def inject():
+            try:
+                _wait_for_log(log, 20_000, VM_STARTUP_TIMEOUT_S)
+                subprocess.run([cansend, "vcan0", f"{CLASSIC_IDS[0]:03X}#{box['bad'].hex()}"], check=True,
+                               timeout=VM_PEER_TIMEOUT_S)
+                box["done"] = time.monotonic()
+            except Exception as exc:  # noqa: BLE001 - reported by the test's thread
+                box["error"] = exc
+        box["t"] = threading.Thread(target=inject, daemon=True)
+        box["t"].start()
+
+    o = run(cfg, record=True, log=str(log), on_plan=on_plan, on_spawn=on_spawn)
+    box["t"].join(VM_PEER_TIMEOUT_S)
+    frames = dump.stop()
+    assert "error" not in box, repr(box.get("error"))
+    assert o.status == "complete" and o.log_complete is True, (o.status, o.messages, o.log_missing)
+    ref = run_single(build_system(cfg))
+    for name in ("x", "theta", "xm"):
+        assert np.array_equal(getattr(o, name), getattr(ref, name)), name
+    udp = run(dataclasses.replace(cfg, transport=dataclasses.replace(seed_cfg.transport, kind="can")), record=False)
+    assert udp.status == "complete", udp.messages
+    _same(udp, o, "classic over udp_multicast vs over socketcan")
+    assert o.counters["controller"].get("bad_crc") == 1, o.counters
+    assert [r["reason"] for r in read_log(log).messages["rejected"]] == ["bad_crc"]
+    assert {m.arbitration_id for m in frames} == set(CLASSIC_IDS)
+    assert all(not m.is_fd and len(m.data) == 8 for m in frames)
+    db = load_dbc()
+    L = read_log(log)
+    meas = {m["seq"]: m for m in L.messages["meas"]}
+    tele = {m["seq"]: m for m in L.messages["tele"]}
+    seen = {CLASSIC_IDS[0]: {}, CLASSIC_IDS[2]: {}}  # sample -> decoded signals
+    last = {CLASSIC_IDS[0]: -1, CLASSIC_IDS[2]: -1}
+    for m in frames:
+        if m.data == box["bad"] or m.arbitration_id not in seen:
+            continue  # cansend's frame (refused above), actuations, END
+        sig = db.decode_message(m.arbitration_id, m.data)
+        if m.arbitration_id == CLASSIC_IDS[2] and sig["part"] == 0:
+            continue
+        i = m.arbitration_id
+        # the counter's step from the last frame: 0 is a retransmission of it, byte for byte
+        k = last[i] + ((sig["counter"] - last[i]) % COUNTER_MOD or (COUNTER_MOD if last[i] < 0 else 0))
+        last[i] = k
+        assert seen[i].setdefault(k, sig) == sig, (k, sig)
+    assert sorted(seen[CLASSIC_IDS[0]]) == sorted(meas) == list(range(2001)) == sorted(seen[CLASSIC_IDS[2]])
+    for k, sig in seen[CLASSIC_IDS[0]].items():
+        assert (sig["x1"], sig["x2"], sig["u_applied"]) == (meas[k]["x1"], meas[k]["x2"], meas[k]["u_applied"]), k
+    for k, sig in seen[CLASSIC_IDS[2]].items():
+        assert (sig["th1"], sig["th2"], sig["thr"]) == (tele[k]["theta1"], tele[k]["theta2"], tele[k]["theta_r"]), k
+    assert o.steps == 2001
