@@ -358,3 +358,23 @@ def test_frames_with_a_bad_crc_injected_into_a_run_are_refused_counted_and_logge
     reasons = sorted(r["reason"] for r in L.messages.get("rejected", []))
     assert reasons == sorted(r for _, r in box["sent"]), reasons
     assert all(len(bytes.fromhex(r["hex"])) in (7, 8) for r in L.messages["rejected"])
+
+
+def test_the_shipped_classic_config_is_the_seed_with_the_wires_quanta(seed_cfg):
+    """configs/can-classic.toml is configs/can.toml with [wire] profile = "classic": over
+    udp_multicast it gives the in-process run of the seed with the sensor and actuator quanta
+    2^-11 and 2^-9 set by hand, bit for bit."""
+    from dstr.config import load_config
+    from tests.conftest import ROOT
+
+    cfg = with_overrides(load_config(ROOT / "configs" / "can-classic.toml"), duration=1.0)
+    assert cfg.wire.profile == "classic" and cfg.transport.kind == "can"
+    by_hand = with_overrides(seed_cfg, transport="inproc", duration=1.0)
+    by_hand = dataclasses.replace(by_hand, sensor=dataclasses.replace(by_hand.sensor, quantum=(FACTOR_X, FACTOR_X)),
+                                  actuator=dataclasses.replace(by_hand.actuator, quantum=FACTOR_U))
+    ref = run_single(build_system(by_hand))
+    o = run(cfg, record=False)
+    assert o.status == "complete", o.messages
+    assert np.array_equal(o.x, ref.x) and np.array_equal(o.theta, ref.theta) and np.array_equal(o.xm, ref.xm)
+    plain = run_single(build_system(with_overrides(seed_cfg, duration=1.0)))
+    assert not np.array_equal(o.theta, plain.theta)  # the quanta act
