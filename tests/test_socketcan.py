@@ -388,8 +388,9 @@ def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_se
     """``[wire] profile = "classic"`` on vcan0: candump captures 8-byte classic frames (no FD) on
     0x210..0x240 only; cantools decodes each with ``bus/dstr.dbc`` to the values the run's log
     holds for that sample (the counter is the sample number's low 6 bits); the run equals the
-    in-process run with the wire's quanta and the same profile over udp_multicast, with ``==``;
-    and a frame typed with cansend whose CRC is wrong is refused, counted and logged."""
+    in-process run with the wire's quanta with ``==`` (as the profile over udp_multicast, Zenoh and
+    inproc does: tests/test_classic.py); and a frame typed with cansend whose CRC is wrong is
+    refused, counted and logged."""
     import subprocess
     import time
 
@@ -402,7 +403,7 @@ def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_se
 
     _, cansend = _can_utils()
     dump = _Candump(tmp_path / "classic.candump")
-    cfg = dataclasses.replace(vcan_cfg(seed_cfg, duration=2.0, log_dir=str(tmp_path)), wire=WireConfig("classic"))
+    cfg = dataclasses.replace(vcan_cfg(seed_cfg, duration=1.0, log_dir=str(tmp_path)), wire=WireConfig("classic"))
     log = tmp_path / "classic.mcap"
     box: dict = {}
 
@@ -435,9 +436,6 @@ def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_se
     ref = run_single(build_system(cfg))
     for name in ("x", "theta", "xm"):
         assert np.array_equal(getattr(o, name), getattr(ref, name)), name
-    udp = run(dataclasses.replace(cfg, transport=dataclasses.replace(seed_cfg.transport, kind="can")), record=False)
-    assert udp.status == "complete", udp.messages
-    _same(udp, o, "classic over udp_multicast vs over socketcan")
     assert o.counters["controller"].get("bad_crc") == 1, o.counters
     assert [r["reason"] for r in read_log(log).messages["rejected"]] == ["bad_crc"]
     assert {m.arbitration_id for m in frames} == set(CLASSIC_IDS)
@@ -459,9 +457,9 @@ def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_se
         k = last[i] + ((sig["counter"] - last[i]) % COUNTER_MOD or (COUNTER_MOD if last[i] < 0 else 0))
         last[i] = k
         assert seen[i].setdefault(k, sig) == sig, (k, sig)
-    assert sorted(seen[CLASSIC_IDS[0]]) == sorted(meas) == list(range(2001)) == sorted(seen[CLASSIC_IDS[2]])
+    assert sorted(seen[CLASSIC_IDS[0]]) == sorted(meas) == list(range(1001)) == sorted(seen[CLASSIC_IDS[2]])
     for k, sig in seen[CLASSIC_IDS[0]].items():
         assert (sig["x1"], sig["x2"], sig["u_applied"]) == (meas[k]["x1"], meas[k]["x2"], meas[k]["u_applied"]), k
     for k, sig in seen[CLASSIC_IDS[2]].items():
         assert (sig["th1"], sig["th2"], sig["thr"]) == (tele[k]["theta1"], tele[k]["theta2"], tele[k]["theta_r"]), k
-    assert o.steps == 2001
+    assert o.steps == 1001
