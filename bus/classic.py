@@ -26,11 +26,13 @@ Counter.  The low 6 bits of the frame's sequence number. A receiver rebuilds the
 number from the last it accepted on that channel: delta = (counter - last) mod 64; 0 is a
 repetition (passed on with the same number: the services count duplicates), 1..MAX_DELTA
 moves forward (delta - 1 frames lost), anything else is an old frame and is rejected
-(``bad_counter``). A sender whose sequence jumps by more than :data:`MAX_DELTA` (a loss burst
-of 31 samples or more) cannot be told apart from an old frame, so it refuses to send it.
+(``bad_counter``). In lockstep, a sender whose sequence jumps by more than :data:`MAX_DELTA` (a
+loss burst of 31 samples or more) cannot be told apart from an old frame, so it refuses to send
+it. In real time (``clocked``) such a jump is a loop that stalled, and the receiver tells it
+from an old frame by the time since the last frame.
 
 What the profile does not carry: send times, the controller's receive time and the sample
-time (rebuilt as seq h). Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report
+time (rebuilt as seq h; an actuation's, from the low 16 bits of the measurement it answers). Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report
 says that hop latencies are not on this wire. This module is pure: bytes in, bytes out.
 """
 
@@ -143,6 +145,13 @@ class ClassicEncoder:
     ----------
     run_tag : int
         The run's 16-bit tag (the CRC's Data ID).
+    h : float
+        Sample period [s]: an actuation's measurement is sample ``round(t / h)``.
+    clocked : bool
+        A real-time run: a sequence jump past :data:`MAX_DELTA` (a stalled loop) is sent, and
+        the receiver places it by the time since the last frame (:class:`ClassicDecoder`).
+        In lockstep (False) such a jump is refused: frame times there say nothing of the
+        sample.
 
     Attributes
     ----------
@@ -150,8 +159,10 @@ class ClassicEncoder:
         Signals clamped to +-INT_MAX so far.
     """
 
-    def __init__(self, run_tag: int) -> None:
+    def __init__(self, run_tag: int, h: float, clocked: bool = False) -> None:
         self.saturated = 0
+        self._h = float(h)
+        self._clocked = bool(clocked)
         self._crc0 = _crc_starts(run_tag)
         self._last = [-1, -1, -1]  # newest seq sent on meas, act, tele
 
@@ -161,7 +172,7 @@ class ClassicEncoder:
     def _counter(self, ch: int, seq: int) -> int:
         last = self._last[ch]
         if seq > last:
-            if seq - last > MAX_DELTA:
+            if seq - last > MAX_DELTA and not self._clocked:
                 name = ("meas", "act", "tele")[ch]
                 raise SendGapError(
                     f"classic wire: {name} seq {seq} follows {last}, a jump of {seq - last}; the 6-bit "
@@ -187,7 +198,8 @@ class ClassicEncoder:
         if ch == 1:
             _, _, _, seq, _, t, u, _recv, step_ns = ACTUATION_STRUCT.unpack(data)
             step_us = min(max(step_ns, 0) // 1000, 0xFFFF)
-            body = _ACT.pack(c(u, FACTOR_U), step_us, seq & 0xFFFF, self._counter(1, seq), 0)
+            meas = round(t / self._h) & 0xFFFF  # the measurement answered (its time is t = k h)
+            body = _ACT.pack(c(u, FACTOR_U), step_us, meas, self._counter(1, seq), 0)
             return (self._seal(1, body[:7]),)
         if ch == 2:
             _, _, _, seq, _, r, xm1, xm2, th1, th2, thr = TELEMETRY_STRUCT.unpack(data)
@@ -209,6 +221,12 @@ class ClassicDecoder:
         The run's 16-bit tag (the CRC's Data ID, and the tag of the fd64 frames made).
     h : float
         Sample period [s]: the sample time of frame k is ``k * h``, as its sender computes it.
+    clocked : bool
+        A real-time run: a counter step past :data:`MAX_DELTA` is a forward jump when at least
+        that many periods have passed since the last accepted frame on its channel (the
+        multiple of 64 is the one nearest the time elapsed), and an old frame otherwise; the
+        first frame of a channel is taken as sample ``counter``. In lockstep such a step is
+        always an old frame.
 
     Attributes
     ----------
@@ -217,10 +235,13 @@ class ClassicDecoder:
         ``tele_incomplete`` (a telemetry part without its other half).
     """
 
-    def __init__(self, run_tag: int, h: float) -> None:
+    def __init__(self, run_tag: int, h: float, clocked: bool = False) -> None:
         self.rejected: dict = {}
         self._tag = run_tag
         self._h = h
+        self._h_ns = h * 1e9
+        self._clocked = bool(clocked)
+        self._last_ns = [0, 0, 0]  # receive time of the last accepted frame per channel [ns]
         self._crc0 = _crc_starts(run_tag)
         self._last = [-1, -1, -1]
         self._pending = None  # (seq, r, xm1, xm2) of a telemetry part 0 awaiting its part 1
@@ -229,20 +250,32 @@ class ClassicDecoder:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return None, reason
 
-    def _seq(self, ch: int, counter: int) -> int:
-        """The sequence number of ``counter`` on ``ch``, or -1 for an old frame."""
+    def _seq(self, ch: int, counter: int, recv_ns: int) -> int:
+        """The sequence number of ``counter`` on ``ch`` received at ``recv_ns``, or -1 for an
+        old frame."""
         last = self._last[ch]
         d = (counter - last) % COUNTER_MOD
         if d == 0 and last >= 0:
             return last  # a repetition: the service above counts it
         if 0 < d <= MAX_DELTA:
-            self._last[ch] = last + d
-            return last + d
-        return -1
+            seq = last + d
+        elif self._clocked and last < 0:
+            seq = counter
+        elif self._clocked:
+            periods = (recv_ns - self._last_ns[ch]) / self._h_ns
+            if periods < MAX_DELTA:
+                return -1  # too soon for a gap the counter cannot carry: an old frame
+            seq = last + d + COUNTER_MOD * max(0, round((periods - d) / COUNTER_MOD))
+        else:
+            return -1
+        self._last[ch] = seq
+        self._last_ns[ch] = recv_ns
+        return seq
 
-    def decode(self, ch: int, data: bytes) -> tuple[bytes | None, str | None]:
+    def decode(self, ch: int, data: bytes, recv_ns: int = 0) -> tuple[bytes | None, str | None]:
         """(fd64 frame or None, rejection reason or None) of the classic frame ``data`` received
-        on channel index ``ch``; (None, None): a telemetry part 0, held for its part 1."""
+        on channel index ``ch`` at ``recv_ns`` [ns; read only when clocked]; (None, None): a
+        telemetry part 0, held for its part 1."""
         if len(data) != FRAME_BYTES:
             return self._reject("bad_length")
         if crc8_j1850(data[:7], self._crc0[ch]) != data[7]:
@@ -264,7 +297,7 @@ class ClassicDecoder:
             n1, n2, n3, _, _ = _I3.unpack(data)
             return TELEMETRY_STRUCT.pack(_KT, VERSION, tag, p[0], 0, p[1], p[2], p[3], n1 * FACTOR_TH, n2 * FACTOR_TH,
                                          n3 * FACTOR_TH), None
-        seq = self._seq(ch, counter)
+        seq = self._seq(ch, counter, recv_ns)
         if seq < 0:
             return self._reject("bad_counter")
         if ch == 0:
@@ -272,8 +305,11 @@ class ClassicDecoder:
             return MEASUREMENT_STRUCT.pack(_KM, VERSION, tag, seq, 0, seq * h, n1 * FACTOR_X, n2 * FACTOR_X,
                                            n3 * FACTOR_U), None
         if ch == 1:
-            n, step_us, _meas, _, _ = _ACT.unpack(data)
-            return ACTUATION_STRUCT.pack(_KA, VERSION, tag, seq, 0, seq * h, n * FACTOR_U, 0, step_us * 1000), None
+            n, step_us, m16, _, _ = _ACT.unpack(data)
+            # the measurement answered: the one of those low 16 bits nearest this frame's number
+            # (the same in lockstep; in real time the controller's cycle k answers about sample k)
+            meas = seq + ((m16 - seq + 0x8000) & 0xFFFF) - 0x8000
+            return ACTUATION_STRUCT.pack(_KA, VERSION, tag, seq, 0, meas * h, n * FACTOR_U, 0, step_us * 1000), None
         n1, n2, n3, _, _ = _I3.unpack(data)
         if self._pending is not None:
             self._reject("tele_incomplete")  # the part 0 before lost its part 1

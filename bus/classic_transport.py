@@ -36,17 +36,20 @@ class ClassicTransport(Transport):
         The backend endpoint (new, not yet open); its subscriptions and wait mode are this one's.
     h : float
         Sample period [s]: receivers rebuild a frame's sample time as ``seq * h``.
+    clocked : bool
+        A real-time run (:class:`bus.classic.ClassicDecoder`: how a long gap is told from an
+        old frame).
     """
 
     CAN_SPIN = True
     CAN_PARK = True
 
-    def __init__(self, inner: Transport, h: float) -> None:
+    def __init__(self, inner: Transport, h: float, clocked: bool = False) -> None:
         super().__init__(inner.run_id, inner.subscribe, inner.wait)
         self.inner = inner
         tag = run_tag_for(inner.run_id)
-        self._enc = ClassicEncoder(tag)
-        self._dec = ClassicDecoder(tag, float(h))
+        self._enc = ClassicEncoder(tag, float(h), clocked)
+        self._dec = ClassicDecoder(tag, float(h), clocked)
         self._rejected: collections.deque = collections.deque(maxlen=REJECTED_KEPT)
 
     def _open(self) -> None:
@@ -71,7 +74,7 @@ class ClassicTransport(Transport):
             rx = inner.recv(remaining)
             if rx is None:
                 return None
-            frame, reason = dec.decode(channel_index(rx.channel), rx.data)
+            frame, reason = dec.decode(channel_index(rx.channel), rx.data, rx.recv_ns)
             if frame is not None:
                 return Received(rx.channel, frame, rx.recv_ns)
             if reason is not None:

@@ -1030,10 +1030,6 @@ def _validate_wire(cfg: Config) -> None:
         return
     from bus.classic import FACTOR_U, FACTOR_X
 
-    if cfg.run.mode == "realtime":
-        raise ConfigError("wire.profile = 'classic' runs in lockstep (and in process): its frames carry no "
-                          "timestamps, which a real-time run's latency accounting needs (use wire.profile = 'fd64' "
-                          "for run.mode = 'realtime')")
     for i, q in enumerate(cfg.sensor.quantum):
         if q != 0.0 and not (q >= FACTOR_X and _multiple(q, FACTOR_X)):
             raise ConfigError(f"sensor.quantum[{i}] = {q!r} with wire.profile = 'classic' must be 0 (the wire's "

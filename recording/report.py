@@ -11,15 +11,17 @@ from recording.logread import LogArrays, LogData
 from study.metrics import closed_loop_metrics
 from study.system import build_system
 
-__all__ = ["CLASSIC_LATENCY_NOTE", "latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
+__all__ = ["CLASSIC_LATENCY_NOTE", "CLASSIC_HOPS", "latency_stats", "latency_trace", "report_log", "report_text", "write_csv", "write_plots", "envelope",
            "PLOT_COLUMNS", "END_STATUS_NAMES", "CSV_BLOCK", "hop_series", "match_applied", "sample_times",
            "HOPS_LOCKSTEP", "HOPS_REALTIME"]
 
 
 #: What the report says of the hop latencies of a classic-profile log (wire.profile = "classic").
-CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so the hops are not measured (only the "
-                        "controller's step time, in whole us); the gains, model and input in this log are the wire's "
-                        "quantised values")
+CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so only the hops timed within one process "
+                        "are measured (the controller's step; in real time, sensor to actuator at the plant); the "
+                        "gains, model and input in this log are the wire's quantised values")
+#: The hops of :func:`hop_series` a classic-profile log has: each is timed on one process's clock.
+CLASSIC_HOPS = frozenset({"controller_step", "sensor_to_actuator"})
 
 
 def latency_stats(ns: np.ndarray) -> dict:
@@ -63,14 +65,18 @@ HOPS_REALTIME = (("plant sends late", "plant_send_late", True),
                  ("sensor -> actuator (at the plant)", "sensor_to_actuator", True))
 
 
-def hop_series(a: LogArrays, applied: dict | None = None, h: float | None = None) -> list:
+def hop_series(a: LogArrays, applied: dict | None = None, h: float | None = None, wire: str = "fd64") -> list:
     """Where a sample's time goes, hop by hop: ``[(label, key, drawn, ns)]``, ``ns`` a float
     array of one latency per sample [ns; NaN where the hop did not happen] (docs/logging.md
     and, for real time, docs/realtime.md "Where the latency goes").
 
     ``applied`` and ``h`` (the real-time plant's applied actuations, the sample time [s]) are
     needed for a real-time log's hops to and at the plant; without them those hops are empty.
+    ``wire = "classic"`` (a log of the classic profile, whose frames carry no timestamps): only
+    the hops measured within one process, :data:`CLASSIC_HOPS`.
     """
+    if wire == "classic":
+        return [hop for hop in hop_series(a, applied, h) if hop[1] in CLASSIC_HOPS]
     if a.cycle is None:
         T = _timing(a)
         v = (T["recv"] - T["meas_send"], T["step"], T["act_send"] - T["recv"], T["act_log"] - T["act_send"],
@@ -94,9 +100,9 @@ def hop_series(a: LogArrays, applied: dict | None = None, h: float | None = None
     return [(lab, key, drawn, np.asarray(x, dtype=float)) for (lab, key, drawn), x in zip(HOPS_REALTIME, v)]
 
 
-def _hops(a: LogArrays, applied: dict | None = None, h: float | None = None) -> dict:
+def _hops(a: LogArrays, applied: dict | None = None, h: float | None = None, wire: str = "fd64") -> dict:
     """p50 / p99 / max of every hop of :func:`hop_series`, by key."""
-    return {key: latency_stats(ns) for _, key, _, ns in hop_series(a, applied, h)}
+    return {key: latency_stats(ns) for _, key, _, ns in hop_series(a, applied, h, wire)}
 
 
 def match_applied(a: LogArrays, applied: dict) -> np.ndarray:
@@ -215,10 +221,8 @@ def report_log(L: LogData, a: LogArrays, cfg, path, applied: dict | None = None)
         V[np.arange(a.n)[keep][: Vk.shape[0]]] = Vk
         summary.update({"theta_final": m.theta_final, "tail_rms_e1": m.tail_rms_e1, "max_dV": m.max_dV,
                         "sum_pos_dV": m.sum_pos_dV, "diverged": m.diverged, "steps": m.steps,
-                        "latency": _hops(a, applied, cfg.simulation.h)})
+                        "latency": _hops(a, applied, cfg.simulation.h, cfg.wire.profile)})
         if cfg.wire.profile == "classic":
-            # the classic frames carry no send or receive times: only the controller's step time
-            summary["latency"] = {k: v for k, v in summary["latency"].items() if k == "controller_step"}
             summary["latency_note"] = CLASSIC_LATENCY_NOTE
         if a.cycle is not None:
             summary["cycles_not_stepped"] = len(a.not_stepped)
@@ -420,7 +424,7 @@ def write_plots(out_dir, sys_, a: LogArrays, V: np.ndarray, hops: dict | None,
     save(fig, "lyapunov.png")
 
     series = [(lab, key, (v * 1e-3)[np.isfinite(v)]) for lab, key, drawn, v in hop_series(a, applied, sys_.h)
-              if drawn]
+              if drawn and (hops is None or key in hops)]  # the summary's hops: a classic log has fewer
     hi_us = max((float(np.percentile(us, 99.5)) * 1.2 for _, _, us in series if us.size), default=1.0) + 1.0
     unit, scale = ("ms", 1e-3) if hi_us > 5000.0 else ("µs", 1.0)
     bins = np.linspace(0.0, hi_us * scale, 121)

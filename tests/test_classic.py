@@ -84,7 +84,7 @@ def test_the_dbc_describes_the_classic_frames_and_cantools_decodes_them():
     assert factors["u"] == factors["u_applied"] == FACTOR_U
     assert factors["th1"] == factors["th2"] == factors["thr"] == FACTOR_TH
     assert msgs[2].is_multiplexed()
-    enc, dec = ClassicEncoder(TAG), ClassicDecoder(TAG, H)
+    enc, dec = ClassicEncoder(TAG, H), ClassicDecoder(TAG, H)
     (f,) = enc.encode(0, _meas(5))
     sig = db.decode_message(CLASSIC_IDS[0], f)
     m = codec.decode(dec.decode(0, f)[0])
@@ -114,7 +114,7 @@ def test_the_wire_value_is_the_effects_quantiser_bit_for_bit():
 
 
 def test_out_of_range_values_saturate_and_are_counted_never_wrap():
-    enc, dec = ClassicEncoder(TAG), ClassicDecoder(TAG, H)
+    enc, dec = ClassicEncoder(TAG, H), ClassicDecoder(TAG, H)
     big = 40.0  # 81,920 counts at FACTOR_X: an int16 would wrap it to a negative value
     (f,) = enc.encode(0, _meas(0, x1=big, x2=-big, u=1e6))
     m = codec.decode(dec.decode(0, f)[0])
@@ -124,7 +124,7 @@ def test_out_of_range_values_saturate_and_are_counted_never_wrap():
 
 
 def test_the_counter_rebuilds_sequence_numbers_and_refuses_old_frames():
-    enc, dec = ClassicEncoder(TAG), ClassicDecoder(TAG, H)
+    enc, dec = ClassicEncoder(TAG, H), ClassicDecoder(TAG, H)
     ks = (0, 1, 1, 2, 2 + MAX_DELTA, 2 + 2 * MAX_DELTA, 3 + 2 * MAX_DELTA)
     frames = {k: enc.encode(0, _meas(k))[0] for k in ks}
     seqs = []
@@ -144,11 +144,39 @@ def test_the_counter_rebuilds_sequence_numbers_and_refuses_old_frames():
     assert COUNTER_MOD == 64 and 0 < MAX_DELTA < COUNTER_MOD // 2 + 1
 
 
+def test_in_real_time_a_long_gap_is_placed_by_the_clock_and_an_old_frame_is_still_refused():
+    """A real-time sender that stalled past MAX_DELTA periods sends on; its receiver takes the
+    multiple of 64 nearest the time elapsed. A frame with the same counter step that comes
+    sooner than such a gap could is an old one."""
+    h_ns = int(H * 1e9)
+    enc, dec = ClassicEncoder(TAG, H, clocked=True), ClassicDecoder(TAG, H, clocked=True)
+    t0 = 10**12
+    frames = {k: enc.encode(0, _meas(k))[0] for k in (0, 1, 41, 142, 143, 144)}  # jumps of 40 and 101: sent
+    got = []
+    for k in (0, 1, 41, 142, 143):
+        frame, reason = dec.decode(0, frames[k], t0 + k * h_ns + 300_000)  # 0.3 ms on the wire
+        assert reason is None, (k, reason)
+        got.append(codec.decode(frame).seq)
+    assert got == [0, 1, 41, 142, 143]
+    # a copy of sample 133 right after 143: a step of 54, as a gap of 54 would be, but too soon
+    (old,) = ClassicEncoder(TAG, H, clocked=True).encode(0, _meas(133))
+    assert dec.decode(0, old, t0 + 143 * h_ns + 400_000) == (None, "bad_counter")
+    assert codec.decode(dec.decode(0, frames[144], t0 + 144 * h_ns + 300_000)[0]).seq == 144
+    # an actuation's sample time is that of the measurement it answers (its low 16 bits are
+    # sent): here cycle k answers sample k - 2, across the 16-bit wrap
+    e2, d2 = ClassicEncoder(TAG, H, clocked=True), ClassicDecoder(TAG, H, clocked=True)
+    for k in range(65_530, 65_545):
+        act = codec.ACTUATION_STRUCT.pack(2, codec.VERSION, TAG, k, 0, (k - 2) * H, 0.5, 0, 2_345_678)
+        d2._last[1] = k - 1 if k == 65_530 else d2._last[1]  # a receiver that has followed the run
+        a = codec.decode(d2.decode(1, e2.encode(1, act)[0], t0 + k * h_ns)[0])
+        assert (a.seq, a.t, a.u, a.step_ns) == (k, (k - 2) * H, 0.5, 2_345_000), k
+
+
 def test_every_refused_frame_is_counted_by_reason():
-    enc, dec = ClassicEncoder(TAG), ClassicDecoder(TAG, H)
+    enc, dec = ClassicEncoder(TAG, H), ClassicDecoder(TAG, H)
     (f,) = enc.encode(0, _meas(0))
     flipped = f[:3] + bytes((f[3] ^ 0x10,)) + f[4:]
-    (foreign,) = ClassicEncoder(TAG ^ 1).encode(0, _meas(0))  # another run's frame: its Data ID differs
+    (foreign,) = ClassicEncoder(TAG ^ 1, H).encode(0, _meas(0))  # another run's frame: its Data ID differs
     a, b = enc.encode(2, _tele(0))
     cases = [(0, f[:7], "bad_length"), (0, f + b"\0", "bad_length"), (0, flipped, "bad_crc"),
              (0, foreign, "bad_crc"), (1, f, "bad_crc"),  # a measurement on the actuation channel
@@ -186,8 +214,6 @@ def test_the_classic_profile_sets_the_runs_quanta(seed_cfg):
      "would round twice"),
     (lambda c: dataclasses.replace(classic(c), actuator=dataclasses.replace(c.actuator, u_max=3.3)),
      "actuator.u_max = 3.3 with wire.profile = 'classic' must be a multiple"),
-    (lambda c: dataclasses.replace(classic(with_overrides(c, transport="zenoh", mode="realtime"))),
-     "runs in lockstep"),
 ])
 def test_a_bad_classic_config_names_the_key(seed_cfg, edit, says):
     with pytest.raises(ConfigError) as exc:
@@ -305,10 +331,10 @@ def test_frames_with_a_bad_crc_injected_into_a_run_are_refused_counted_and_logge
     box: dict = {"sent": []}
 
     def bad_frames(tag: int) -> list:
-        enc = ClassicEncoder(tag)
+        enc = ClassicEncoder(tag, H)
         (m,) = enc.encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag, 3, 0, 3 * H, 0.1, 0.2, 0.0))
         (a,) = enc.encode(1, codec.ACTUATION_STRUCT.pack(2, codec.VERSION, tag, 3, 0, 3 * H, 0.5, 0, 0))
-        (f,) = ClassicEncoder(tag ^ 0x0F0F).encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag ^ 0x0F0F,
+        (f,) = ClassicEncoder(tag ^ 0x0F0F, H).encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag ^ 0x0F0F,
                                                                                    3, 0, 3 * H, 0.1, 0.2, 0.0))
         flip = lambda b: b[:2] + bytes((b[2] ^ 0x01,)) + b[3:]  # noqa: E731
         return [(Channel.MEAS, flip(m), "controller", "bad_crc"), (Channel.MEAS, f, "controller", "bad_crc"),
@@ -378,3 +404,31 @@ def test_the_shipped_classic_config_is_the_seed_with_the_wires_quanta(seed_cfg):
     assert np.array_equal(o.x, ref.x) and np.array_equal(o.theta, ref.theta) and np.array_equal(o.xm, ref.xm)
     plain = run_single(build_system(with_overrides(seed_cfg, duration=1.0)))
     assert not np.array_equal(o.theta, plain.theta)  # the quanta act
+
+
+@pytest.mark.parametrize("transport", ("zenoh", "can"))
+def test_a_realtime_run_over_the_classic_wire_completes_and_its_log_replays(seed_cfg, transport, tmp_path):
+    """Real time on the classic wire: the run completes; its summary has the sensor-to-actuator
+    latency the plant times and no measurement age (the wire has no send times); the report
+    keeps only the hops timed within one process; the log replays bit for bit."""
+    from dstr.summary import realtime_report
+    from recording.report import CLASSIC_HOPS
+    from study.realtime_summary import realtime_summary
+
+    cfg = classic(with_overrides(seed_cfg, transport=transport, mode="realtime", duration=2.0))
+    # a loss window of 3 s, as tests/test_realtime.py's runs: a busy suite can stall a process
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000))
+    log = tmp_path / "rt.mcap"
+    o = run(cfg, record=True, log=str(log))
+    assert o.status == "complete", (o.status, o.messages)
+    s = realtime_summary(cfg, o.plant, o.controller, compare=False)
+    assert s["latency_p50_s"] is not None and 0.0 < s["latency_p50_s"] < cfg.run.timeout_periods * cfg.simulation.h
+    assert s["meas_age_p50_s"] is None and s["actuations_applied"] > 0.5 * s["cycles"] > 0
+    text = realtime_report(cfg, o, {})()
+    assert "measurement age p50 n/a" in text, text
+    for side in ("controller", "plant"):
+        assert not {"bad_crc", "bad_length", "bad_part", "saturated"} & set(o.counters.get(side, {})), o.counters
+    rep = json.loads(dstr_main("report", log, "--json").stdout)
+    assert set(rep["latency"]) <= CLASSIC_HOPS and rep["latency"]["sensor_to_actuator"]["n"] > 0, rep["latency"]
+    rp = dstr_main("replay", log)
+    assert rp.returncode == 0 and "replay OK" in rp.stdout, rp.stdout + rp.stderr

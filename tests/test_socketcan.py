@@ -409,7 +409,7 @@ def test_the_classic_profile_over_vcan_is_classic_can_as_candump_and_cantools_se
 
     def on_plan(run_id, plan):
         tag = codec.run_tag_for(run_id)
-        (m,) = ClassicEncoder(tag).encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag, 3, 0, 0.003,
+        (m,) = ClassicEncoder(tag, cfg.simulation.h).encode(0, codec.MEASUREMENT_STRUCT.pack(1, codec.VERSION, tag, 3, 0, 0.003,
                                                                            0.1, 0.2, 0.0))
         box["bad"] = m[:7] + bytes((m[7] ^ 0xFF,))
 
