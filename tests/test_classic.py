@@ -432,3 +432,38 @@ def test_a_realtime_run_over_the_classic_wire_completes_and_its_log_replays(seed
     assert set(rep["latency"]) <= CLASSIC_HOPS and rep["latency"]["sensor_to_actuator"]["n"] > 0, rep["latency"]
     rp = dstr_main("replay", log)
     assert rp.returncode == 0 and "replay OK" in rp.stdout, rp.stdout + rp.stderr
+
+
+def test_the_decoder_refuses_or_decodes_any_bytes_and_never_raises():
+    """Random bytes of any length on any channel: each is refused with a reason, held (a
+    telemetry part 0), or decoded to a frame the fd64 codec accepts, with finite values on the
+    wire's grid; whatever is refused is counted once."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    dec = ClassicDecoder(TAG, H, clocked=False)
+    seen = {"n": 0}
+
+    @settings(max_examples=3000, deadline=None, derandomize=True)
+    @given(st.integers(0, 3), st.binary(min_size=0, max_size=12), st.booleans())
+    def check(ch, data, good_crc):
+        if good_crc and len(data) == 8:  # give it a valid CRC: past the check, the rest must hold
+            body = data[:7]
+            data = body + bytes((crc8_j1850(body, crc8_j1850(bytes((CLASSIC_IDS[ch] & 0xFF, CLASSIC_IDS[ch] >> 8,
+                                                                     TAG & 0xFF, TAG >> 8))) ^ 0xFF),))
+        before = sum(dec.rejected.values())
+        frame, reason = dec.decode(ch, data, 0)
+        seen["n"] += 1
+        if reason is not None:
+            assert frame is None and sum(dec.rejected.values()) >= before + 1
+            return
+        if frame is None:
+            assert ch == 2  # a part 0 held for its part 1
+            return
+        m = codec.decode(frame, TAG)
+        vals = [getattr(m, f) for f in ("x1", "x2", "u_applied", "u", "r", "xm1", "xm2", "th1", "th2", "thr")
+                if hasattr(m, f)]
+        assert all(math.isfinite(v) and abs(v) <= INT_MAX * max(FACTOR_U, FACTOR_TH) for v in vals), m
+
+    check()
+    assert seen["n"] == 3000 and dec.rejected.get("bad_crc", 0) > 0
