@@ -14,8 +14,9 @@ those of ``bus/dstr.dbc`` (a test checks that they agree). Little-endian through
 Signals.  A value v is sent as n = round(v / q) (half to even), saturated to +-32767 (never
 wrapped; each saturation is counted), and received as n q. Every factor q is a power of two,
 so n q is exact and equals the sensor and actuator quantiser ``q round(v / q)`` of
-:func:`plant_sim.effects.quantise` bit for bit: a classic run equals the in-process kernel
-with those quanta (the config applies them, :func:`dstr.config.effective_quanta`).
+:func:`plant_sim.effects.quantise` (with ``==``: the sign of a zero is not on the wire): a
+classic run equals the in-process kernel with those quanta, which
+:func:`plant_sim.effects.effects_from_config` applies for this profile.
 
 CRC.  CRC-8 SAE J1850 (polynomial 0x1D, initial value and final XOR 0xFF; check value 0x4B)
 over the Data ID and bytes 0-6. The Data ID is the message's CAN id and the run tag (each
@@ -25,14 +26,17 @@ over the Data ID and bytes 0-6. The Data ID is the message's CAN id and the run 
 Counter.  The low 6 bits of the frame's sequence number. A receiver rebuilds the sequence
 number from the last it accepted on that channel: delta = (counter - last) mod 64; 0 is a
 repetition (passed on with the same number: the services count duplicates), 1..MAX_DELTA
-moves forward (delta - 1 frames lost), anything else is an old frame and is rejected
-(``bad_counter``). In lockstep, a sender whose sequence jumps by more than :data:`MAX_DELTA` (a
-loss burst of 31 samples or more) cannot be told apart from an old frame, so it refuses to send
-it. In real time (``clocked``) such a jump is a loop that stalled, and the receiver tells it
-from an old frame by the time since the last frame.
+moves forward (delta - 1 frames lost), anything else is an old frame and is refused
+(``bad_counter``). A sender whose sequence jumps by more than :data:`MAX_DELTA` (a loss burst
+of 31 samples or more) cannot be told apart from an old frame, so it refuses to send it. A
+receiver that itself misses 32 frames or more in a row (a recorder far behind) sees the stream
+go on as "old" frames, each the successor of the one refused before: it then stops placing
+frames on that channel (``unsynced``: every later frame is refused), so that none is logged
+under a wrong number. A loss of exactly a multiple of 64 frames cannot be seen in the counter.
 
 What the profile does not carry: send times, the controller's receive time and the sample
-time (rebuilt as seq h; an actuation's, from the low 16 bits of the measurement it answers). Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report
+time (rebuilt as seq h; an actuation's, from the low 16 bits of the measurement it answers).
+Without timestamps and with a 6-bit counter it runs in lockstep only (the config says so). Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report
 says that hop latencies are not on this wire. This module is pure: bytes in, bytes out.
 """
 
@@ -120,13 +124,16 @@ def _crc_starts(run_tag: int) -> tuple[int, ...]:
 
 
 def to_int(v: float, q: float) -> tuple[int, bool]:
-    """(count of ``v`` at factor ``q``, saturated?): round half to even, clamped to +-INT_MAX."""
-    n = round(v / q)
-    if n > INT_MAX:
-        return INT_MAX, True
-    if n < -INT_MAX:
-        return -INT_MAX, True
-    return n, False
+    """(count of ``v`` at factor ``q``, saturated?): round half to even, clamped to +-INT_MAX
+    (infinities and values past the float range included); NaN is a ValueError."""
+    x = v / q
+    if x >= INT_MAX:
+        return INT_MAX, x > INT_MAX
+    if x <= -INT_MAX:
+        return -INT_MAX, x < -INT_MAX
+    if x != x:
+        raise ValueError(f"classic wire: a value that is not a number ({v!r}) has no count")
+    return round(x), False
 
 
 def wire_value(v: float, q: float) -> float:
@@ -147,11 +154,6 @@ class ClassicEncoder:
         The run's 16-bit tag (the CRC's Data ID).
     h : float
         Sample period [s]: an actuation's measurement is sample ``round(t / h)``.
-    clocked : bool
-        A real-time run: a sequence jump past :data:`MAX_DELTA` (a stalled loop) is sent, and
-        the receiver places it by the time since the last frame (:class:`ClassicDecoder`).
-        In lockstep (False) such a jump is refused: frame times there say nothing of the
-        sample.
 
     Attributes
     ----------
@@ -159,10 +161,9 @@ class ClassicEncoder:
         Signals clamped to +-INT_MAX so far.
     """
 
-    def __init__(self, run_tag: int, h: float, clocked: bool = False) -> None:
+    def __init__(self, run_tag: int, h: float) -> None:
         self.saturated = 0
         self._h = float(h)
-        self._clocked = bool(clocked)
         self._crc0 = _crc_starts(run_tag)
         self._last = [-1, -1, -1]  # newest seq sent on meas, act, tele
 
@@ -172,7 +173,7 @@ class ClassicEncoder:
     def _counter(self, ch: int, seq: int) -> int:
         last = self._last[ch]
         if seq > last:
-            if seq - last > MAX_DELTA and not self._clocked:
+            if seq - last > MAX_DELTA:
                 name = ("meas", "act", "tele")[ch]
                 raise SendGapError(
                     f"classic wire: {name} seq {seq} follows {last}, a jump of {seq - last}; the 6-bit "
@@ -221,61 +222,56 @@ class ClassicDecoder:
         The run's 16-bit tag (the CRC's Data ID, and the tag of the fd64 frames made).
     h : float
         Sample period [s]: the sample time of frame k is ``k * h``, as its sender computes it.
-    clocked : bool
-        A real-time run: a counter step past :data:`MAX_DELTA` is a forward jump when at least
-        that many periods have passed since the last accepted frame on its channel (the
-        multiple of 64 is the one nearest the time elapsed), and an old frame otherwise; the
-        first frame of a channel is taken as sample ``counter``. In lockstep such a step is
-        always an old frame.
 
     Attributes
     ----------
     rejected : dict
-        Frames refused, by reason: ``bad_length``, ``bad_crc``, ``bad_counter``, ``bad_part``,
-        ``tele_incomplete`` (a telemetry part without its other half).
+        Frames refused, by reason: ``bad_length``, ``bad_crc``, ``bad_counter``, ``unsynced``
+        (after this receiver lost count on that channel), ``bad_part``, ``tele_incomplete`` (a
+        telemetry part without its other half).
+    evicted : list of bytes
+        Telemetry parts 0 refused because the next part 0 came before their part 1; the
+        caller takes them (they are counted in ``rejected`` already).
     """
 
-    def __init__(self, run_tag: int, h: float, clocked: bool = False) -> None:
+    def __init__(self, run_tag: int, h: float) -> None:
         self.rejected: dict = {}
+        self.evicted: list = []
         self._tag = run_tag
         self._h = h
-        self._h_ns = h * 1e9
-        self._clocked = bool(clocked)
-        self._last_ns = [0, 0, 0]  # receive time of the last accepted frame per channel [ns]
         self._crc0 = _crc_starts(run_tag)
         self._last = [-1, -1, -1]
-        self._pending = None  # (seq, r, xm1, xm2) of a telemetry part 0 awaiting its part 1
+        self._refused = [-1, -1, -1]  # counter of the last frame refused as old, per channel
+        self._unsynced = [False, False, False]
+        self._pending = None  # (seq, r, xm1, xm2, bytes) of a telemetry part 0 awaiting its part 1
 
     def _reject(self, reason: str) -> tuple[None, str]:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return None, reason
 
-    def _seq(self, ch: int, counter: int, recv_ns: int) -> int:
-        """The sequence number of ``counter`` on ``ch`` received at ``recv_ns``, or -1 for an
-        old frame."""
+    def _seq(self, ch: int, counter: int) -> int:
+        """The sequence number of ``counter`` on ``ch``; -1: an old frame, -2: unsynced."""
+        if self._unsynced[ch]:
+            return -2
         last = self._last[ch]
         d = (counter - last) % COUNTER_MOD
         if d == 0 and last >= 0:
             return last  # a repetition: the service above counts it
         if 0 < d <= MAX_DELTA:
-            seq = last + d
-        elif self._clocked and last < 0:
-            seq = counter
-        elif self._clocked:
-            periods = (recv_ns - self._last_ns[ch]) / self._h_ns
-            if periods < MAX_DELTA:
-                return -1  # too soon for a gap the counter cannot carry: an old frame
-            seq = last + d + COUNTER_MOD * max(0, round((periods - d) / COUNTER_MOD))
-        else:
-            return -1
-        self._last[ch] = seq
-        self._last_ns[ch] = recv_ns
-        return seq
+            self._last[ch] = last + d
+            self._refused[ch] = -1
+            return last + d
+        # an old frame; but one that follows the frame refused before it is the stream going
+        # on after a gap this receiver cannot measure: stop placing frames rather than misplace
+        if self._refused[ch] >= 0 and counter == (self._refused[ch] + 1) % COUNTER_MOD:
+            self._unsynced[ch] = True
+            return -2
+        self._refused[ch] = counter
+        return -1
 
-    def decode(self, ch: int, data: bytes, recv_ns: int = 0) -> tuple[bytes | None, str | None]:
+    def decode(self, ch: int, data: bytes) -> tuple[bytes | None, str | None]:
         """(fd64 frame or None, rejection reason or None) of the classic frame ``data`` received
-        on channel index ``ch`` at ``recv_ns`` [ns; read only when clocked]; (None, None): a
-        telemetry part 0, held for its part 1."""
+        on channel index ``ch``; (None, None): a telemetry part 0, held for its part 1."""
         if len(data) != FRAME_BYTES:
             return self._reject("bad_length")
         if crc8_j1850(data[:7], self._crc0[ch]) != data[7]:
@@ -293,13 +289,14 @@ class ClassicDecoder:
             if p is None or p[0] % COUNTER_MOD != counter:
                 if p is not None:
                     self._reject("tele_incomplete")
-                return self._reject("tele_incomplete")
+                    self.evicted.append(p[4])
+                return self._reject("unsynced" if self._unsynced[2] else "tele_incomplete")
             n1, n2, n3, _, _ = _I3.unpack(data)
             return TELEMETRY_STRUCT.pack(_KT, VERSION, tag, p[0], 0, p[1], p[2], p[3], n1 * FACTOR_TH, n2 * FACTOR_TH,
                                          n3 * FACTOR_TH), None
-        seq = self._seq(ch, counter, recv_ns)
+        seq = self._seq(ch, counter)
         if seq < 0:
-            return self._reject("bad_counter")
+            return self._reject("bad_counter" if seq == -1 else "unsynced")
         if ch == 0:
             n1, n2, n3, _, _ = _I3.unpack(data)
             return MEASUREMENT_STRUCT.pack(_KM, VERSION, tag, seq, 0, seq * h, n1 * FACTOR_X, n2 * FACTOR_X,
@@ -313,5 +310,6 @@ class ClassicDecoder:
         n1, n2, n3, _, _ = _I3.unpack(data)
         if self._pending is not None:
             self._reject("tele_incomplete")  # the part 0 before lost its part 1
-        self._pending = (seq, n1 * FACTOR_X, n2 * FACTOR_X, n3 * FACTOR_X)
+            self.evicted.append(self._pending[4])
+        self._pending = (seq, n1 * FACTOR_X, n2 * FACTOR_X, n3 * FACTOR_X, bytes(data))
         return None, None

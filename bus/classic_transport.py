@@ -36,20 +36,17 @@ class ClassicTransport(Transport):
         The backend endpoint (new, not yet open); its subscriptions and wait mode are this one's.
     h : float
         Sample period [s]: receivers rebuild a frame's sample time as ``seq * h``.
-    clocked : bool
-        A real-time run (:class:`bus.classic.ClassicDecoder`: how a long gap is told from an
-        old frame).
     """
 
     CAN_SPIN = True
     CAN_PARK = True
 
-    def __init__(self, inner: Transport, h: float, clocked: bool = False) -> None:
+    def __init__(self, inner: Transport, h: float) -> None:
         super().__init__(inner.run_id, inner.subscribe, inner.wait)
         self.inner = inner
         tag = run_tag_for(inner.run_id)
-        self._enc = ClassicEncoder(tag, float(h), clocked)
-        self._dec = ClassicDecoder(tag, float(h), clocked)
+        self._enc = ClassicEncoder(tag, float(h))
+        self._dec = ClassicDecoder(tag, float(h))
         self._rejected: collections.deque = collections.deque(maxlen=REJECTED_KEPT)
 
     def _open(self) -> None:
@@ -74,7 +71,11 @@ class ClassicTransport(Transport):
             rx = inner.recv(remaining)
             if rx is None:
                 return None
-            frame, reason = dec.decode(channel_index(rx.channel), rx.data, rx.recv_ns)
+            frame, reason = dec.decode(channel_index(rx.channel), rx.data)
+            if dec.evicted:  # telemetry parts 0 whose part 1 never came
+                for data in dec.evicted:
+                    self._rejected.append((Received(rx.channel, data, rx.recv_ns), "tele_incomplete"))
+                dec.evicted.clear()
             if frame is not None:
                 return Received(rx.channel, frame, rx.recv_ns)
             if reason is not None:
@@ -95,6 +96,12 @@ class ClassicTransport(Transport):
         out = list(self._rejected)
         self._rejected.clear()
         return out
+
+    @property
+    def dropped(self) -> dict:
+        """The backend's frames dropped for a full receive queue (Zenoh's recorder queue), by
+        channel; empty where the backend keeps no such count."""
+        return getattr(self.inner, "dropped", {})
 
     def widen_receive_buffer(self, nbytes: int) -> int | None:
         """The backend's :meth:`bus.can_transport.CanTransport.widen_receive_buffer`, where it has one."""

@@ -360,7 +360,7 @@ _CLASSIC = ("bus.classic_transport", "ClassicTransport")
 
 def open_transport(
     settings: "TransportSettings", run_id: str, subscribe: frozenset[Channel], wait: str = "block",
-    *, profile: str = "fd64", h: float | None = None, clocked: bool = False, **backend: object,
+    *, profile: str = "fd64", h: float | None = None, **backend: object,
 ) -> Transport:
     """Build (but do not open) the transport chosen by the settings type.
 
@@ -379,8 +379,6 @@ def open_transport(
         :class:`bus.classic_transport.ClassicTransport` (CAN: classic frames on the classic ids).
     h : float, optional
         Sample period [s]; required by "classic" (receivers rebuild sample times from it).
-    clocked : bool
-        A real-time run ("classic": how a receiver tells a long gap from an old frame).
     **backend
         Options of the chosen backend only (e.g. Zenoh's ``queue_frames``).
 
@@ -403,6 +401,6 @@ def open_transport(
             module = importlib.import_module(module_name)
             tr = getattr(module, class_name)(settings, run_id, subscribe, wait, **backend)
             if classic:  # imported like a backend: only when chosen
-                return getattr(importlib.import_module(_CLASSIC[0]), _CLASSIC[1])(tr, h, clocked)
+                return getattr(importlib.import_module(_CLASSIC[0]), _CLASSIC[1])(tr, h)
             return tr
     raise TransportConfigError(f"settings: unsupported type {type(settings).__name__}")

@@ -274,9 +274,7 @@ def _rt_cycle(ws, st, m_u8, a_u8, t_u8, m_len, LOG, kf, wall_s, late_s, prev_row
     r = command_value(ck, cp, t)
     LOG[row, 0] = seq
     LOG[row, 1] = late_s
-    sent_ns = m_i64[L.HDR_W_SEND_NS]
-    # a frame of the classic wire carries no send time (0): its age is not known
-    LOG[row, 2] = (now_ns - float(sent_ns)) * 1e-9 if sent_ns != 0 else math.nan
+    LOG[row, 2] = (now_ns - float(m_i64[L.HDR_W_SEND_NS])) * 1e-9
     LOG[row, 4] = r
     xm1 = st[0]
     xm2 = st[1]

@@ -1030,6 +1030,11 @@ def _validate_wire(cfg: Config) -> None:
         return
     from bus.classic import FACTOR_U, FACTOR_X
 
+    if cfg.run.mode == "realtime":
+        raise ConfigError("wire.profile = 'classic' runs in lockstep (and in process): its frames carry no "
+                          "timestamps and a 6-bit counter, so a real-time stall of 32 periods or more, or a "
+                          "recorder that falls 32 frames behind, could not be placed in time (use wire.profile = "
+                          "'fd64' for run.mode = 'realtime')")
     for i, q in enumerate(cfg.sensor.quantum):
         if q != 0.0 and not (q >= FACTOR_X and _multiple(q, FACTOR_X)):
             raise ConfigError(f"sensor.quantum[{i}] = {q!r} with wire.profile = 'classic' must be 0 (the wire's "

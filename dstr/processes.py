@@ -365,8 +365,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     else:
         wait = "park"
     with open_transport(plan[role], args.run_id, subscriptions(role, cfg.run.mode), wait,
-                        profile=cfg.wire.profile, h=cfg.simulation.h,
-                        clocked=cfg.run.mode == "realtime", **_send_backend(cfg, plan[role])) as tr:
+                        profile=cfg.wire.profile, h=cfg.simulation.h, **_send_backend(cfg, plan[role])) as tr:
         make = make_plant_service if role == "plant" else make_controller_service
         service = make(cfg, tr, args.run_id)
         _install_stop(service)

@@ -149,8 +149,7 @@ def run_recorder(cfg, cfg_dict: dict, settings, run_id: str, log_path: str, out:
         # 22 s of 1 kHz) keeps a backlog out of its memory's high-water mark
         backend = ({"queue_frames": cap, "ring_frames": RECORDER_RING_FRAMES, "take_period_s": RECORDER_TAKE_S}
                    if isinstance(settings, ZenohSettings) else {})
-        with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=h,
-                            clocked=cfg.run.mode == "realtime", **backend) as tr:
+        with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=h, **backend) as tr:
             _widen_receive_buffer(tr)
             # Lower this thread, after the transport's own threads have started: they keep taking
             # frames off the bus into memory (in real time a little below the loop's priority)
@@ -314,8 +313,7 @@ def _run_bare(cfg, settings, run_id: str, out: str | None, stop: dict, on_loop_e
 
     limit = cfg.run.startup_timeout_s + (3600.0 if until_stopped(cfg)
                                          else n_samples(cfg.simulation.duration, cfg.simulation.h) / 1000.0 + 60.0)
-    with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=cfg.simulation.h,
-                        clocked=cfg.run.mode == "realtime", **backend):
+    with open_transport(settings, run_id, _SUBSCRIBE, profile=cfg.wire.profile, h=cfg.simulation.h, **backend):
         if out:
             Path(str(out) + ".ready").write_text("ready")
         t0 = time.monotonic()

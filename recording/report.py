@@ -17,11 +17,11 @@ __all__ = ["CLASSIC_LATENCY_NOTE", "CLASSIC_HOPS", "latency_stats", "latency_tra
 
 
 #: What the report says of the hop latencies of a classic-profile log (wire.profile = "classic").
-CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so only the hops timed within one process "
-                        "are measured (the controller's step; in real time, sensor to actuator at the plant); the "
-                        "gains, model and input in this log are the wire's quantised values")
-#: The hops of :func:`hop_series` a classic-profile log has: each is timed on one process's clock.
-CLASSIC_HOPS = frozenset({"controller_step", "sensor_to_actuator"})
+CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so the hops are not measured (only the "
+                        "controller's step time, in whole us); the gains, model and input in this log are the wire's "
+                        "quantised values")
+#: The hops of :func:`hop_series` a classic-profile log has: the one timed within one process.
+CLASSIC_HOPS = frozenset({"controller_step"})
 
 
 def latency_stats(ns: np.ndarray) -> dict:

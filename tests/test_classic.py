@@ -144,32 +144,26 @@ def test_the_counter_rebuilds_sequence_numbers_and_refuses_old_frames():
     assert COUNTER_MOD == 64 and 0 < MAX_DELTA < COUNTER_MOD // 2 + 1
 
 
-def test_in_real_time_a_long_gap_is_placed_by_the_clock_and_an_old_frame_is_still_refused():
-    """A real-time sender that stalled past MAX_DELTA periods sends on; its receiver takes the
-    multiple of 64 nearest the time elapsed. A frame with the same counter step that comes
-    sooner than such a gap could is an old one."""
-    h_ns = int(H * 1e9)
-    enc, dec = ClassicEncoder(TAG, H, clocked=True), ClassicDecoder(TAG, H, clocked=True)
-    t0 = 10**12
-    frames = {k: enc.encode(0, _meas(k))[0] for k in (0, 1, 41, 142, 143, 144)}  # jumps of 40 and 101: sent
-    got = []
-    for k in (0, 1, 41, 142, 143):
-        frame, reason = dec.decode(0, frames[k], t0 + k * h_ns + 300_000)  # 0.3 ms on the wire
-        assert reason is None, (k, reason)
-        got.append(codec.decode(frame).seq)
-    assert got == [0, 1, 41, 142, 143]
-    # a copy of sample 133 right after 143: a step of 54, as a gap of 54 would be, but too soon
-    (old,) = ClassicEncoder(TAG, H, clocked=True).encode(0, _meas(133))
-    assert dec.decode(0, old, t0 + 143 * h_ns + 400_000) == (None, "bad_counter")
-    assert codec.decode(dec.decode(0, frames[144], t0 + 144 * h_ns + 300_000)[0]).seq == 144
-    # an actuation's sample time is that of the measurement it answers (its low 16 bits are
-    # sent): here cycle k answers sample k - 2, across the 16-bit wrap
-    e2, d2 = ClassicEncoder(TAG, H, clocked=True), ClassicDecoder(TAG, H, clocked=True)
-    for k in range(65_530, 65_545):
-        act = codec.ACTUATION_STRUCT.pack(2, codec.VERSION, TAG, k, 0, (k - 2) * H, 0.5, 0, 2_345_678)
-        d2._last[1] = k - 1 if k == 65_530 else d2._last[1]  # a receiver that has followed the run
-        a = codec.decode(d2.decode(1, e2.encode(1, act)[0], t0 + k * h_ns)[0])
-        assert (a.seq, a.t, a.u, a.step_ns) == (k, (k - 2) * H, 0.5, 2_345_000), k
+def test_a_receiver_that_loses_count_refuses_every_later_frame_rather_than_misplace_it():
+    """A recorder that misses 40 frames in a row sees the stream go on with counter steps of
+    41, 42, ...: the first looks like an old frame (refused), the second follows it, so the
+    receiver knows it lost count and refuses everything after on that channel. An isolated old
+    frame (a stale copy) is refused alone and the stream goes on."""
+    enc, dec = ClassicEncoder(TAG, H), ClassicDecoder(TAG, H)
+    frames = [enc.encode(0, _meas(k))[0] for k in range(200)]
+    for k in range(10):
+        assert codec.decode(dec.decode(0, frames[k])[0]).seq == k
+    assert dec.decode(0, frames[5]) == (None, "bad_counter")  # a stale copy of 5, alone
+    assert codec.decode(dec.decode(0, frames[10])[0]).seq == 10
+    # frames 11..50 never reach this receiver
+    assert dec.decode(0, frames[51]) == (None, "bad_counter")
+    assert dec.decode(0, frames[52]) == (None, "unsynced")
+    assert all(dec.decode(0, f) == (None, "unsynced") for f in frames[53:200])  # never placed again
+    assert dec.rejected == {"bad_counter": 2, "unsynced": 148}
+    # an actuation's sample time is that of the measurement it answers (its low 16 bits are sent)
+    act = codec.ACTUATION_STRUCT.pack(2, codec.VERSION, TAG, 0, 0, 0.0, 0.5, 0, 2_345_678)
+    a = codec.decode(dec.decode(1, enc.encode(1, act)[0])[0])
+    assert (a.seq, a.t, a.u, a.step_ns) == (0, 0.0, 0.5, 2_345_000)
 
 
 def test_every_refused_frame_is_counted_by_reason():
@@ -214,6 +208,7 @@ def test_the_classic_profile_sets_the_runs_quanta(seed_cfg):
      "would round twice"),
     (lambda c: dataclasses.replace(classic(c), actuator=dataclasses.replace(c.actuator, u_max=3.3)),
      "actuator.u_max = 3.3 with wire.profile = 'classic' must be a multiple"),
+    (lambda c: classic(with_overrides(c, transport="zenoh", mode="realtime")), "runs in lockstep"),
 ])
 def test_a_bad_classic_config_names_the_key(seed_cfg, edit, says):
     with pytest.raises(ConfigError) as exc:
@@ -406,34 +401,6 @@ def test_the_shipped_classic_config_is_the_seed_with_the_wires_quanta(seed_cfg):
     assert not np.array_equal(o.theta, plain.theta)  # the quanta act
 
 
-@pytest.mark.parametrize("transport", ("zenoh", "can"))
-def test_a_realtime_run_over_the_classic_wire_completes_and_its_log_replays(seed_cfg, transport, tmp_path):
-    """Real time on the classic wire: the run completes; its summary has the sensor-to-actuator
-    latency the plant times and no measurement age (the wire has no send times); the report
-    keeps only the hops timed within one process; the log replays bit for bit."""
-    from dstr.summary import realtime_report
-    from recording.report import CLASSIC_HOPS
-    from study.realtime_summary import realtime_summary
-
-    cfg = classic(with_overrides(seed_cfg, transport=transport, mode="realtime", duration=2.0))
-    # a loss window of 3 s, as tests/test_realtime.py's runs: a busy suite can stall a process
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000))
-    log = tmp_path / "rt.mcap"
-    o = run(cfg, record=True, log=str(log))
-    assert o.status == "complete", (o.status, o.messages)
-    s = realtime_summary(cfg, o.plant, o.controller, compare=False)
-    assert s["latency_p50_s"] is not None and 0.0 < s["latency_p50_s"] < cfg.run.timeout_periods * cfg.simulation.h
-    assert s["meas_age_p50_s"] is None and s["actuations_applied"] > 0.5 * s["cycles"] > 0
-    text = realtime_report(cfg, o, {})()
-    assert "measurement age p50 n/a" in text, text
-    for side in ("controller", "plant"):
-        assert not {"bad_crc", "bad_length", "bad_part", "saturated"} & set(o.counters.get(side, {})), o.counters
-    rep = json.loads(dstr_main("report", log, "--json").stdout)
-    assert set(rep["latency"]) <= CLASSIC_HOPS and rep["latency"]["sensor_to_actuator"]["n"] > 0, rep["latency"]
-    rp = dstr_main("replay", log)
-    assert rp.returncode == 0 and "replay OK" in rp.stdout, rp.stdout + rp.stderr
-
-
 def test_the_decoder_refuses_or_decodes_any_bytes_and_never_raises():
     """Random bytes of any length on any channel: each is refused with a reason, held (a
     telemetry part 0), or decoded to a frame the fd64 codec accepts, with finite values on the
@@ -441,7 +408,7 @@ def test_the_decoder_refuses_or_decodes_any_bytes_and_never_raises():
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    dec = ClassicDecoder(TAG, H, clocked=False)
+    dec = ClassicDecoder(TAG, H)
     seen = {"n": 0}
 
     @settings(max_examples=3000, deadline=None, derandomize=True)
@@ -452,7 +419,7 @@ def test_the_decoder_refuses_or_decodes_any_bytes_and_never_raises():
             data = body + bytes((crc8_j1850(body, crc8_j1850(bytes((CLASSIC_IDS[ch] & 0xFF, CLASSIC_IDS[ch] >> 8,
                                                                      TAG & 0xFF, TAG >> 8))) ^ 0xFF),))
         before = sum(dec.rejected.values())
-        frame, reason = dec.decode(ch, data, 0)
+        frame, reason = dec.decode(ch, data)
         seen["n"] += 1
         if reason is not None:
             assert frame is None and sum(dec.rejected.values()) >= before + 1
@@ -467,3 +434,30 @@ def test_the_decoder_refuses_or_decodes_any_bytes_and_never_raises():
 
     check()
     assert seen["n"] == 3000 and dec.rejected.get("bad_crc", 0) > 0
+
+
+def test_a_telemetry_part_left_alone_is_logged_as_refused_with_its_bytes():
+    """A part 0 whose part 1 never comes is refused when the next part 0 arrives, and the
+    wrapper hands its bytes to the recorder like any other refused frame."""
+    from bus.settings import InprocSettings
+    from bus.transport import Channel, open_transport
+
+    s = InprocSettings(hub_name="classic-tele")
+    tag = codec.run_tag_for("tele-run")
+    enc = ClassicEncoder(tag, H)
+    with open_transport(s, "tele-run", frozenset({Channel.TELE}), profile="classic", h=H) as rx, \
+            open_transport(s, "tele-run", frozenset()) as raw:
+        a0, _ = enc.encode(2, codec.TELEMETRY_STRUCT.pack(3, codec.VERSION, tag, 0, 0, *(0.5,) * 6))
+        a1, b1 = enc.encode(2, codec.TELEMETRY_STRUCT.pack(3, codec.VERSION, tag, 1, 0, *(0.25,) * 6))
+        for f in (a0, a1, b1):  # part 1 of sample 0 lost
+            raw.send(Channel.TELE, f)
+        got = rx.recv(5.0)
+        assert got is not None and codec.decode(got.data, tag).seq == 1
+        assert [(r.data, why) for r, why in rx.take_rejected()] == [(a0, "tele_incomplete")]
+        assert rx.frame_counters() == {"tele_incomplete": 1}
+
+
+def test_values_past_the_float_range_saturate_and_nan_is_an_error():
+    assert to_int(math.inf, FACTOR_X) == (INT_MAX, True) and to_int(-1e308, FACTOR_X) == (-INT_MAX, True)
+    with pytest.raises(ValueError, match="not a number"):
+        to_int(math.nan, FACTOR_U)
