@@ -27,7 +27,8 @@ past ``net.core.rmem_max`` where the process may (the default held ~170
 frames: a recorder that fell behind the loop lost the last frames of a run,
 over udp_multicast on a busy host and over socketcan in the vcan VM).
 socketcan is opened with ``receive_own_messages=False``, so there an
-endpoint does not hear itself.
+endpoint does not hear itself, and with a kernel filter (CAN_RAW_FILTER) for the ids it
+subscribes to, so that the other traffic of a real bus never reaches it.
 """
 
 from __future__ import annotations
@@ -143,6 +144,10 @@ class CanTransport(Transport):
 
     def _open(self) -> None:
         kwargs = bus_kwargs(self.settings)
+        if self.settings.interface == "socketcan" and self._ids:
+            # in the kernel (CAN_RAW_FILTER): a frame of another id on a busy real bus never
+            # wakes this process. (udp_multicast has no such filter; _recv drops those frames.)
+            kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._ids)]
         try:
             self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError) as exc:

@@ -74,6 +74,39 @@ def test_a_frame_crosses_vcan0():
         assert _widen_receive_buffer(rx) >= 2 * RECORDER_RCVBUF_BYTES  # the recorder's backlog
 
 
+def test_a_socketcan_endpoint_filters_other_ids_in_the_kernel():
+    """An endpoint that subscribes to measurements asks the kernel for exactly that id
+    (CAN_RAW_FILTER): frames of other ids on vcan0 (another node's traffic on a real bus) never
+    reach its socket, and its own id still does."""
+    import socket
+    import struct
+
+    import can
+
+    from bus.settings import CanSettings
+    from bus.transport import Channel, open_transport
+    from tests.test_bus_transports import _meas, _run_id
+
+    s = CanSettings(interface="socketcan", channel="vcan0")
+    run_id = _run_id()
+    other = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+    try:
+        with open_transport(s, run_id, frozenset({Channel.MEAS})) as rx:
+            sock = rx._bus.socket
+            raw = sock.getsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, 64)
+            # python-can adds the EFF flag to the mask: only standard (11-bit) frames of that id
+            assert [struct.unpack("=II", raw[i:i + 8]) for i in range(0, len(raw), 8)] == [
+                (0x110, 0x7FF | socket.CAN_EFF_FLAG)]
+            for i in (0x123, 0x120, 0x130):  # another node's id, and the loop's others
+                other.send(can.Message(arbitration_id=i, data=b"\x01" * 8, is_extended_id=False))
+            other.send(can.Message(arbitration_id=0x110, data=_meas(run_id, 3), is_fd=True, is_extended_id=False))
+            got = rx._bus.recv(VM_PEER_TIMEOUT_S)
+            assert got is not None and got.arbitration_id == 0x110
+            assert rx._bus.recv(0.5) is None  # nothing else was let through
+    finally:
+        other.shutdown()
+
+
 def test_the_shipped_socketcan_config_runs_with_its_own_peer_timeout():
     """configs/can-socketcan.toml with its own peer timeout (2 s, not the VM's): every kernel is
     compiled before the services say they are ready, so even the emulated CPU keeps within it.
