@@ -17,9 +17,10 @@ __all__ = ["CLASSIC_LATENCY_NOTE", "CLASSIC_HOPS", "latency_stats", "latency_tra
 
 
 #: What the report says of the hop latencies of a classic-profile log (wire.profile = "classic").
-CLASSIC_LATENCY_NOTE = ("latencies: the classic wire carries no timestamps, so the hops are not measured (only the "
-                        "controller's step time, in whole us); the gains, model and input in this log are the wire's "
-                        "quantised values")
+CLASSIC_LATENCY_NOTE = ("classic wire: the gains, the model and the input in this log are the wire's quantised values, "
+                        "so V and its increases below are those of the quantised gains (the run's own summary has the "
+                        "controller's); and the wire carries no timestamps, so the hops are not measured (only the "
+                        "controller's step time, in whole us)")
 #: The hops of :func:`hop_series` a classic-profile log has: the one timed within one process.
 CLASSIC_HOPS = frozenset({"controller_step"})
 
@@ -487,12 +488,12 @@ def report_text(s: dict) -> str:
         lines.append(f"  simulated effects (realised, in the log): measurements lost {fx['meas_lost']}, actuations "
                      f"lost {fx['act_lost']}" + (f", stale arrivals dropped {stale}" if stale is not None else "")
                      + "; the figures below are over the measured samples, of the measured state")
+    if s.get("latency_note"):
+        lines.append(f"  {s['latency_note']}")
     if "theta_final" in s:
         lines += ["  Final adaptive gains: " + ", ".join("n/a" if v is None else f"{v:.8f}" for v in s["theta_final"]),
                   "  Tail RMS of e1: " + ("n/a" if s["tail_rms_e1"] is None else f"{s['tail_rms_e1']:.9f}"),
                   "  Max sampled increase of V: " + ("n/a" if s["max_dV"] is None else f"{s['max_dV']:.6e}")]
-        if s.get("latency_note"):
-            lines.append(f"  {s['latency_note']}")
         for hop, st in s["latency"].items():
             if st["n"]:
                 lines.append(f"  latency {hop:<24} p50 {st['p50_s'] * 1e6:8.1f} us  p99 {st['p99_s'] * 1e6:8.1f} us"
