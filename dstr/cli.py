@@ -116,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--run-id", required=True)
         q.add_argument("--endpoints", default=None, help="JSON transport endpoints chosen by the launcher")
         q.add_argument("--out", default=None, help="result JSON path")
+        if name != "record":
+            q.add_argument("--after", default=None, metavar="READY_FILE",
+                           help="load every kernel, then wait for this file (the previous process's "
+                                "ready file) before joining the bus")
         if name == "record":
             q.add_argument("--log", required=True)
             q.add_argument("--effects", default=None,

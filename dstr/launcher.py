@@ -378,7 +378,8 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
             effects_path = write_effects(sys_, run_dir / "effects.csv")
         order = (["record"] if record else []) + ["controller", "plant"]
         zyg = shared_zygote(cfg.run.startup_timeout_s, cfg.run.mode) if cfg.run.mode == "lockstep" else None
-        for role in order:
+        ready = {role: Path(str(run_dir / f"{role}.npz") + ".ready") for role in order}
+        for i, role in enumerate(order):
             out = run_dir / f"{role}.npz"
             err = open(run_dir / f"{role}.err", "w")
             files[role] = err
@@ -390,17 +391,29 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
                 else:
                     # real time: a fresh interpreter. Forked from the zygote, the real-time loop
                     # missed 2-4 times as many deadlines here (283 and 437 against 118 and 192
-                    # overruns in 20 s, alternating, bench/realtime.py --transports zenoh)
+                    # overruns in 20 s, alternating, bench/realtime.py --transports zenoh). All
+                    # start at once: each loads its kernels, then waits for the previous one's
+                    # ready file before it joins the bus (dstr.processes._warm_then_wait)
+                    if i > 0:
+                        argv += ["--after", str(ready[order[i - 1]])]
                     procs[role] = subprocess.Popen([sys.executable, "-m", "dstr", *argv], stdout=subprocess.DEVNULL,
                                                    stderr=err, stdin=subprocess.DEVNULL)
             if on_spawn is not None:
                 on_spawn(role, procs[role])
-            if role in ("record", "controller") and not _wait_file(Path(str(out) + ".ready"), procs[role],
-                                                                   cfg.run.startup_timeout_s):
+            if zyg is not None and role in ("record", "controller") and not _wait_file(
+                    ready[role], procs[role], cfg.run.startup_timeout_s):
                 # the child failed or hung before opening its transport: stop everything and say why
                 for p in procs.values():
                     _stop(p, 2.0)
                 break
+        else:
+            if zyg is None:
+                # real time: every process is starting; they join the bus in order
+                for role in order[:-1]:
+                    if not _wait_file(ready[role], procs[role], cfg.run.startup_timeout_s):
+                        for p in procs.values():
+                            _stop(p, 2.0)
+                        break
         info: dict = {}
         with OffLoopCpu(cfg):
             exits = _supervise(procs, cfg, on_loop_done=lambda ex: _write_outcome(run_dir, procs, ex), info=info)

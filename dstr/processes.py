@@ -311,6 +311,28 @@ def warm_kernels(modes: tuple[str, ...] = ("lockstep", "realtime")) -> None:
             make(cfg, _NoBus(), "20000101T000000Z-00000000").warm_up()
 
 
+def _warm_then_wait(cfg, role: str, run_id: str, ready: Path) -> None:
+    """Load this role's kernels with no bus (the imports and numba's cache: most of a fresh
+    interpreter's start-up), then wait for ``ready``, the previous process's ready file.
+
+    `dstr run` starts a real-time run's fresh interpreters together, so their start-ups overlap
+    instead of adding up, while each still joins the bus only after the one before it listens.
+    This runs before the CPU isolation (:func:`_isolate_loop_cpu`), so that the start-ups may use
+    every CPU. A wait longer than ``run.startup_timeout_s`` exits 1 naming the file; the launcher,
+    which gives up on the previous process first, stops this one sooner.
+    """
+    import time
+
+    make = make_plant_service if role == "plant" else make_controller_service
+    make(cfg, _NoBus(), run_id).warm_up()
+    end = time.monotonic() + cfg.run.startup_timeout_s
+    while not ready.exists():
+        if time.monotonic() > end:
+            raise SystemExit(f"dstr {role}: {ready} did not appear within run.startup_timeout_s = "
+                             f"{cfg.run.startup_timeout_s:g} s")
+        time.sleep(0.005)
+
+
 def _die_with_parent() -> None:
     """SIGTERM this child when the launcher dies (even by SIGKILL): it stops cleanly, the
     recorder finalises its log. Linux prctl(PR_SET_PDEATHSIG); best effort elsewhere."""
@@ -348,6 +370,9 @@ def cmd_process(args: argparse.Namespace) -> int:
     if plan is None:
         raise SystemExit(f"dstr {role}: --endpoints is required (the launcher provides it)")
     _die_with_parent()
+    after = getattr(args, "after", None)
+    if after:
+        _warm_then_wait(cfg, role, args.run_id, Path(after))
     loop = _isolate_loop_cpu(cfg, role) if cfg.run.mode == "realtime" else None
     if role == "record":
         from recording.recorder import run_recorder

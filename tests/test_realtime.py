@@ -611,3 +611,22 @@ def test_the_recorder_lowers_only_its_writing_thread():
         assert out["nice_out"] == min(before + 2 * nice, 19) and out["left"] == 1, out
     else:
         assert out["rt"] == [os.SCHED_OTHER] * 6, out
+
+
+def test_a_realtime_process_waits_for_the_one_before_it_and_gives_up_naming_its_file(seed_cfg, tmp_path):
+    """`dstr run` starts a real-time run's processes together: each loads its kernels, then waits
+    for the previous one's ready file before it joins the bus; one that never appears ends the
+    wait after run.startup_timeout_s, with the file named."""
+    import time
+
+    from dstr.processes import _warm_then_wait
+
+    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime")
+    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, startup_timeout_s=0.3))
+    ready = tmp_path / "controller.npz.ready"
+    t0 = time.monotonic()
+    with pytest.raises(SystemExit, match="controller.npz.ready did not appear within run.startup_timeout_s = 0.3"):
+        _warm_then_wait(cfg, "plant", "20000101T000000Z-00000000", ready)
+    assert time.monotonic() - t0 >= 0.3
+    ready.write_text("ready")
+    _warm_then_wait(cfg, "controller", "20000101T000000Z-00000000", ready)  # there: returns at once
