@@ -17,7 +17,8 @@ Verified here: 2000 frames, 2000 received, 0 packets on the NIC
 Quirks.  A udp_multicast bus hears its own frames, and every bus bound to
 the same UDP port hears every group joined on that port, so runs must use
 distinct ports (:func:`bus.ports.free_udp_port`) and receivers filter by
-CAN id here and by run tag in the codec.  python-can's udp_multicast needs
+CAN id (in the kernel, by a socket filter: see :meth:`CanTransport._attach_id_filter`) and by
+run tag in the codec.  python-can's udp_multicast needs
 ``msgpack`` (the ``python-can[multicast]`` extra).  python-can binds the
 socket to ``[::]:<port>``, so unicast UDP sent to that port from the
 network would reach it too; it only ever sends to the group, and every
@@ -107,6 +108,12 @@ def bus_kwargs(settings: CanSettings) -> dict:
 #: SO_RCVBUFFORCE, which the socket module does not name (Linux): SO_RCVBUF past
 #: ``net.core.rmem_max``, for a process with CAP_NET_ADMIN.
 _SO_RCVBUFFORCE = 33
+#: SO_ATTACH_FILTER (Linux), which the socket module does not name: a classic BPF program.
+_SO_ATTACH_FILTER = 26
+#: Where a udp_multicast datagram holds the CAN id, as a socket filter sees it: the 8-byte UDP
+#: header, then python-can's msgpack map (``pack_message``): its map byte, "timestamp" and a
+#: float64, "arbitration_id", the uint16 marker 0xcd, then the id (ids 256-65535, as ours).
+_UDP_ID_OFFSET = 8 + 1 + 10 + 9 + 15 + 1
 
 
 class CanTransport(Transport):
@@ -155,6 +162,33 @@ class CanTransport(Transport):
                 f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}"
             ) from exc
         self.widen_receive_buffer(_RCVBUF_BYTES)
+        if self.settings.interface == "udp_multicast" and self._ids and self._ids != frozenset(self._id_of):
+            self._attach_id_filter()
+
+    def _attach_id_filter(self) -> None:
+        """udp_multicast's counterpart of socketcan's CAN_RAW_FILTER: a classic BPF socket filter
+        that drops, in the kernel, the datagrams of CAN ids this endpoint does not subscribe to
+        (its own frames, looped back, among them), so that a loop process wakes once a period
+        instead of once a frame. It reads the id where python-can's msgpack layout puts it
+        (:data:`_UDP_ID_OFFSET`, checked by its uint16 marker); a datagram of another layout is
+        kept, and _recv filters it as before."""
+        import ctypes
+        import struct
+
+        ids = sorted(self._ids)
+        n = len(ids)
+        prog = [(0x30, 0, 0, _UDP_ID_OFFSET - 1),  # ldb: msgpack's uint16 marker before the id
+                (0x15, 0, n + 2, 0xCD),            # not it: another layout, to the accept
+                (0x28, 0, 0, _UDP_ID_OFFSET)]      # ldh: the id (big-endian, as msgpack has it)
+        prog += [(0x15, n - j, 0, i) for j, i in enumerate(ids)]  # one of ours: to the accept
+        prog += [(0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]      # drop; accept (whole datagram)
+        code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in prog))
+        try:
+            with socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM) as dup:
+                dup.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
+                               struct.pack("HL", len(prog), ctypes.addressof(code)))
+        except OSError:
+            pass  # no socket filters here: _recv drops those frames in Python, as without it
 
     def widen_receive_buffer(self, nbytes: int) -> int | None:
         """Ask for a receive buffer of ``nbytes`` on the open socket (best effort).

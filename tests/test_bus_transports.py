@@ -840,3 +840,45 @@ def test_bus_imports_no_backend_and_no_sibling_package():
         text = path.read_text()
         for sibling in ("controller", "plant_sim", "dstr"):
             assert f"import {sibling}" not in text and f"from {sibling}" not in text, path
+
+
+def test_a_udp_multicast_endpoint_drops_other_ids_in_the_kernel():
+    """An endpoint subscribed to actuations gets, at its socket, only the actuation id: its
+    socket filter drops the other ids (its own frames, looped back, among them) before python-can
+    reads them. A datagram of another layout than python-can's (here an integer timestamp) is
+    kept, and filtered by id in Python as before; the recorder, which takes every id, has none."""
+    import socket
+
+    import can
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    from bus.can_transport import _UDP_ID_OFFSET
+
+    s = CanSettings(port=free_udp_port())
+    with open_transport(s, _run_id(), frozenset({Channel.ACT})) as rx, open_transport(s, _run_id(), frozenset()) as tx:
+        for ch in (Channel.MEAS, Channel.TELE, Channel.END, Channel.ACT):
+            tx.send(ch, bytearray(48))
+        odd = can.Message(arbitration_id=0x110, data=bytes(7), timestamp=7, is_extended_id=False)
+        datagram = pack_message(odd)
+        assert datagram[_UDP_ID_OFFSET - 9] != 0xCD  # not the layout the filter reads
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as raw:
+            raw.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)
+            raw.sendto(datagram, (s.channel, s.port))
+        got = []
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and len(got) < 2:
+            m = rx._bus.recv(0.2)  # python-can's own receive: what reached the socket
+            if m is not None:
+                got.append((m.arbitration_id, len(m.data)))
+        assert rx._bus.recv(0.3) is None
+    assert got == [(0x120, 48), (0x110, 7)], got
+    with open_transport(s, _run_id(), frozenset(Channel)) as everything, open_transport(s, _run_id(), frozenset()) as tx:
+        for ch in Channel:
+            tx.send(ch, bytearray(48))
+        ids = []
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and len(ids) < 4:
+            m = everything._bus.recv(0.2)
+            if m is not None:
+                ids.append(m.arbitration_id)
+    assert ids == [0x110, 0x120, 0x130, 0x140], ids  # every id reaches a recorder
