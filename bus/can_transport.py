@@ -153,7 +153,7 @@ class CanTransport(Transport):
         kwargs = bus_kwargs(self.settings)
         if self.settings.interface == "socketcan" and self._ids:
             # in the kernel (CAN_RAW_FILTER): a frame of another id on a busy real bus never
-            # wakes this process. (udp_multicast has no such filter; _recv drops those frames.)
+            # wakes this process (udp_multicast: a socket filter, _attach_id_filter)
             kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._ids)]
         try:
             self._bus = can.Bus(**kwargs)
@@ -186,7 +186,7 @@ class CanTransport(Transport):
         try:
             with socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM) as dup:
                 dup.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
-                               struct.pack("HL", len(prog), ctypes.addressof(code)))
+                               struct.pack("HP", len(prog), ctypes.addressof(code)))  # sock_fprog
         except OSError:
             pass  # no socket filters here: _recv drops those frames in Python, as without it
 
