@@ -44,6 +44,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from bus.classic import PROFILES
 from bus.errors import TransportClosed, TransportConfigError
 from bus.settings import CanSettings, InprocSettings, ZenohSettings
 
@@ -388,8 +389,8 @@ def open_transport(
         A transport in the "new" state; use it as a context manager or call
         :meth:`Transport.open`.
     """
-    if profile not in ("fd64", "classic"):
-        raise TransportConfigError(f"profile: must be fd64 or classic, got {profile!r}")
+    if profile not in PROFILES:
+        raise TransportConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
     classic = profile == "classic"
     if classic:
         if h is None or not (h > 0.0 and math.isfinite(h)):

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bus.classic import FACTOR_U, FACTOR_X
+from bus.classic import PROFILES as WIRE_PROFILES
 from recording.mcaplog import LOG_ENCODINGS
 
 __all__ = [
@@ -74,8 +76,6 @@ __all__ = [
 ]
 
 TRANSPORTS = ("zenoh", "can", "inproc")
-#: values of ``wire.profile`` (the same as :data:`bus.classic.PROFILES`; a test checks)
-WIRE_PROFILES = ("fd64", "classic")
 MODES = ("lockstep", "realtime")
 
 #: Float keys whose meaning needs +inf. Every other float must be finite (NaN and -inf never
@@ -1028,8 +1028,6 @@ def _validate_wire(cfg: Config) -> None:
         raise ConfigError(f"wire.profile must be one of {', '.join(repr(p) for p in WIRE_PROFILES)}, got {w.profile!r}")
     if w.profile != "classic":
         return
-    from bus.classic import FACTOR_U, FACTOR_X
-
     if cfg.run.mode == "realtime":
         raise ConfigError("wire.profile = 'classic' runs in lockstep (and in process): its frames carry no "
                           "timestamps and a 6-bit counter, so a real-time stall of 32 periods or more, or a "
