@@ -42,16 +42,11 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
     names = ("xm1", "xm2", "theta1", "theta2", "theta_r")
     # the classic wire logs r, the model, the gains and u as its int16 counts read back: the
     # replayed values are compared after the same rounding (bus.classic.wire_value)
-    if cfg.wire.profile == "classic":
+    classic = cfg.wire.profile == "classic"
+    if classic:
         from bus.classic import FACTOR_TH, FACTOR_U, FACTOR_X, wire_value
 
         qs = (FACTOR_X, FACTOR_X, FACTOR_X, FACTOR_TH, FACTOR_TH, FACTOR_TH, FACTOR_U)
-        seen = wire_value
-    else:
-        qs = (0.0,) * 7
-
-        def seen(v: float, q: float) -> float:
-            return v
     # a real-time row is a controller cycle: r is the command at the cycle's time, and the kernel
     # steps once per cycle that stepped (a skipped cycle advances nothing)
     ks = a.index
@@ -67,10 +62,10 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
             k = kk[j]
             row = tele[j]
             r = command_value(ck, cp, k * h)
-            if row[0] != seen(r, qs[0]):
+            if row[0] != (wire_value(r, qs[0]) if classic else r):
                 return {"ok": False, "samples": k0 + j, "mismatch": {"seq": k, "field": "r", "logged": row[0], "replayed": r}}
             for i, nm in enumerate(names):
-                if row[i + 1] != seen(st[i], qs[i + 1]):
+                if row[i + 1] != (wire_value(st[i], qs[i + 1]) if classic else st[i]):
                     return {"ok": False, "samples": k0 + j,
                             "mismatch": {"seq": k, "field": nm, "logged": row[i + 1], "replayed": float(st[i])}}
             if not has[j]:
@@ -79,7 +74,7 @@ def replay_log(L: LogData, a: LogArrays, cfg) -> dict:
                 kernel_hold(k_.coef, st, r)
                 continue
             u = kernel_step(k_.coef, st, x[j][0], x[j][1], r)
-            if u_log[j] != seen(u, qs[6]):
+            if u_log[j] != (wire_value(u, qs[6]) if classic else u):
                 return {"ok": False, "samples": k0 + j, "mismatch": {"seq": k, "field": "u", "logged": u_log[j], "replayed": u}}
     N = build_system(cfg).N  # None: a run until stopped has no expected length
     return {"ok": a.n > 0, "samples": a.n, "mismatch": None, "log_complete": L.complete,
