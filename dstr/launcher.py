@@ -406,14 +406,13 @@ def run(cfg: Config, *, log: str | None = None, record: bool = True, quiet: bool
                 for p in procs.values():
                     _stop(p, 2.0)
                 break
-        else:
-            if zyg is None:
-                # real time: every process is starting; they join the bus in order
-                for role in order[:-1]:
-                    if not _wait_file(ready[role], procs[role], cfg.run.startup_timeout_s):
-                        for p in procs.values():
-                            _stop(p, 2.0)
-                        break
+        if zyg is None:
+            # real time: every process is starting; they join the bus in order
+            for role in order[:-1]:
+                if not _wait_file(ready[role], procs[role], cfg.run.startup_timeout_s):
+                    for p in procs.values():
+                        _stop(p, 2.0)
+                    break
         info: dict = {}
         with OffLoopCpu(cfg):
             exits = _supervise(procs, cfg, on_loop_done=lambda ex: _write_outcome(run_dir, procs, ex), info=info)
