@@ -36,8 +36,9 @@ under a wrong number. A loss of exactly a multiple of 64 frames cannot be seen i
 
 What the profile does not carry: send times, the controller's receive time and the sample
 time (rebuilt as seq h; an actuation's, from the low 16 bits of the measurement it answers).
-Without timestamps and with a 6-bit counter it runs in lockstep only (the config says so). Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report
-says that hop latencies are not on this wire. This module is pure: bytes in, bytes out.
+Receivers see ``send_ns = 0`` and ``meas_recv_ns = 0``; the report says that hop latencies
+are not on this wire. Without timestamps and with a 6-bit counter the profile runs in lockstep
+only (the config says so). This module is pure: bytes in, bytes out.
 """
 
 from __future__ import annotations
@@ -304,7 +305,7 @@ class ClassicDecoder:
         if ch == 1:
             n, step_us, m16, _, _ = _ACT.unpack(data)
             # the measurement answered: the one of those low 16 bits nearest this frame's number
-            # (the same in lockstep; in real time the controller's cycle k answers about sample k)
+            # (in lockstep the very same number)
             meas = seq + ((m16 - seq + 0x8000) & 0xFFFF) - 0x8000
             return ACTUATION_STRUCT.pack(_KA, VERSION, tag, seq, 0, meas * h, n * FACTOR_U, 0, step_us * 1000), None
         n1, n2, n3, _, _ = _I3.unpack(data)
