@@ -13,7 +13,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from controller.jit import loop_safe
 
 __all__ = [
     "Command",
@@ -101,7 +102,7 @@ class Command:
         return float(command_value(kind, params, float(t)))
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def command_value(kind: int, params: np.ndarray, t: float) -> float:
     """Evaluate r(t) (loop-safe: no allocation).
 

@@ -18,9 +18,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from controller.design import STRDesign
+from controller.jit import loop_safe
 from controller.laws import LAW_ID
 from controller.zoh import zoh
 
@@ -80,7 +80,7 @@ def build_coefficients(design: STRDesign, h: float) -> np.ndarray:
     return c
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def kernel_step(c: np.ndarray, st: np.ndarray, x1: float, x2: float, r: float) -> float:
     """One fixed-step control update (loop-safe, no allocation).
 
@@ -141,7 +141,7 @@ def kernel_step(c: np.ndarray, st: np.ndarray, x1: float, x2: float, r: float) -
     return u
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _in_dead_zone(c: np.ndarray, s: float, e1: float, e2: float) -> bool:
     """Inside the dead zone: |s| <= s0 (c[20] >= 0), or |e| <= e0 (c[21] >= 0)."""
     if c[20] >= 0.0:
@@ -149,7 +149,7 @@ def _in_dead_zone(c: np.ndarray, s: float, e1: float, e2: float) -> bool:
     return e1 * e1 + e2 * e2 <= c[21] * c[21]
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _leak(c: np.ndarray, law: float, s: float, th1: float, th2: float, thr: float) -> float:
     """The leakage rate (1/s) multiplying Gamma th: sigma, sigma_s(|th|) or mu |s|."""
     if law == _SIGMA:
@@ -160,7 +160,7 @@ def _leak(c: np.ndarray, law: float, s: float, th1: float, th2: float, thr: floa
     return c[20] * abs(s)
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def kernel_hold(c: np.ndarray, st: np.ndarray, r: float) -> None:
     """Sample k without a measurement (it was lost): no control update (loop-safe).
 
@@ -174,7 +174,7 @@ def kernel_hold(c: np.ndarray, st: np.ndarray, r: float) -> None:
     st[1] = c[2] * xm1 + c[3] * xm2 + c[5] * r
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def controller_rhs(
     c: np.ndarray, z: np.ndarray, x1: float, x2: float, r: float, dz: np.ndarray
 ) -> float:

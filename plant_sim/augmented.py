@@ -31,9 +31,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from scipy.linalg import expm
 
+from controller.jit import loop_safe
 from controller.zoh import zoh, zoh_delayed
 from plant_sim.effects import EC_AL, EC_ML, EC_TAL, EC_TML, Effects, actuate, draw_jitter, draw_lost
 from plant_sim.exact import split_delay
@@ -106,11 +106,13 @@ def augment(plant: Plant, fx: Effects, x0) -> AugmentedPlant:
 
 def ring_slots(h: float, tau: float, jitter_max: float) -> tuple[int, int, int]:
     """(m_lo, m_hi, W): actuation j arrives in an interval j + m with m_lo <= m <= m_hi, and a
-    ring of W = m_hi + 2 slots holds every actuation that may still arrive."""
+    ring of W >= m_hi + 2 slots holds every actuation that may still arrive. W is a power of
+    two, so that actuation j's slot is ``j & (W - 1)`` (an integer division per arrival
+    considered cost more than the rest of a jittered sample)."""
     m_lo, _ = split_delay(tau, h)
     m_hi, _ = split_delay(tau + jitter_max, h)
     m_hi += 1  # the split of tau + j is computed per actuation; one spare for its rounding
-    return m_lo, m_hi, m_hi + 2
+    return m_lo, m_hi, 1 << (m_hi + 1).bit_length()
 
 
 def _gamma_table(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, float]:
@@ -163,15 +165,14 @@ def build_augmented(ap: AugmentedPlant, h: float, tau: float, jitter: bool) -> t
     return apc, table
 
 
-@njit(cache=True, nogil=True)
+@loop_safe(inline=True)
 def schedule(apc: np.ndarray, ec: np.ndarray, ring: np.ndarray, k: int, u: float, jit: float) -> None:
     """Actuation k, value u, sent: put the input it applies and its arrival into the ring.
 
     ``jit`` >= 0 is its jitter (s). Ring rows: [applied value, arrival interval, offset (s), seq].
     """
     h = apc[A_H]
-    W = ring.shape[0]
-    s = k % W
+    s = k & (ring.shape[0] - 1)  # ring_slots: a power of two
     ring[s, 0] = actuate(ec, u)
     if jit == 0.0:
         ring[s, 1] = k + apc[A_M]
@@ -189,7 +190,7 @@ def schedule(apc: np.ndarray, ec: np.ndarray, ring: np.ndarray, k: int, u: float
     ring[s, 3] = k
 
 
-@njit(cache=True, nogil=True)
+@loop_safe(inline=True)
 def _gamma(apc, table, sig, out, off):
     """out[off:off + n] = Gamma(h - sig) for an offset sig in [0, h] (exact special offsets first)."""
     n = int(apc[A_N])
@@ -221,7 +222,7 @@ def _gamma(apc, table, sig, out, off):
         out[off + i] = table[c, T * n + i] + b * acc
 
 
-@njit(cache=True, nogil=True)
+@loop_safe(inline=True)
 def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray, aps: np.ndarray, k: int,
             m_lo: int, m_hi: int, ev: np.ndarray, tmp: np.ndarray) -> None:
     """Integrate interval k, [t_k, t_k+1), exactly, applying the arrivals that fall in it.
@@ -244,7 +245,7 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
         Scratch.
     """
     n = int(apc[A_N])
-    W = ring.shape[0]
+    mask = ring.shape[0] - 1  # ring_slots: a power of two
     og = A_OFF + NZ_MAX * NZ_MAX
     # Phi z
     for i in range(n):
@@ -260,7 +261,7 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
     if apc[A_NCELL] == 0.0:
         # no jitter: the one actuation that can arrive in interval k is k - m, at delta
         j = k - m_lo
-        s = j % W
+        s = j & mask
         if j >= 0 and ring[s, 3] == j and ring[s, 1] == k and j > aps[1]:
             for i in range(n):
                 tmp[i] += apc[og + i] * cur  # G_old
@@ -273,7 +274,7 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
         if j0 < 0:
             j0 = 0
         for j in range(j0, k - m_lo + 1):
-            s = j % W
+            s = j & mask
             if ring[s, 3] == j and ring[s, 1] == k:
                 o = ring[s, 2]
                 # insertion by (offset, seq): at one instant the newer actuation comes last and wins
@@ -291,7 +292,7 @@ def advance(apc: np.ndarray, table: np.ndarray, z: np.ndarray, ring: np.ndarray,
                 aps[2] += 1.0  # stale: an older actuation than the one applied
                 continue
             o = ev[e, 0]
-            v = ring[j % W, 0]
+            v = ring[j & mask, 0]
             if pos == 0.0 and o == delta:
                 for i in range(n):
                     tmp[i] += apc[og + i] * cur  # G_old
@@ -440,7 +441,7 @@ class EffectPlant:
         advance(self.apc, self.table, z, ring, aps, 0, self.m_lo, self.m_hi, self.ev.copy(), self.tmp.copy())
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _begin(ec, keys, tml, tal, tj, k, gst):
     m_lost = draw_lost(ec, EC_ML, EC_TML, keys[1], tml, k, gst, 0)
     a_lost = draw_lost(ec, EC_AL, EC_TAL, keys[2], tal, k, gst, 1)

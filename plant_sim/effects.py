@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from controller.jit import loop_safe
+
 __all__ = [
     "STREAMS",
     "Loss",
@@ -280,7 +282,7 @@ _S11 = np.uint64(11)
 _TWO53 = 1.0 / 9007199254740992.0
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def uniform(key: np.uint64, i: int) -> float:
     """Draw ``i`` (>= 0) of the stream ``key``: SplitMix64's output, as a double in [0, 1)."""
     z = key + np.uint64(i + 1) * _GOLDEN
@@ -295,13 +297,13 @@ def uniform(key: np.uint64, i: int) -> float:
 # functions below, which the plant simulator and realise() use, are built on them: one
 # definition of each value.
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def jitter_scalar(key: np.uint64, k: int, jmax: float) -> float:
     """j_k = jmax U_k (s)."""
     return jmax * uniform(key, k) if jmax > 0.0 else 0.0
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def lost_scalar(key: np.uint64, k: int, bad: bool, p_gb: float, p_bg: float, loss_good: float,
                 loss_bad: float) -> tuple[bool, bool]:
     """(frame k lost?, the chain's next state: bad?) of a Gilbert-Elliott chain in state ``bad``."""
@@ -311,7 +313,7 @@ def lost_scalar(key: np.uint64, k: int, bad: bool, p_gb: float, p_bg: float, los
     return lost, nxt
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def noise_scalar(key: np.uint64, k: int, s1: float, s2: float) -> tuple[float, float]:
     """(n1, n2) of sample k: the Box-Muller pair of draws 2k, 2k + 1, scaled by sigma."""
     if s1 == 0.0 and s2 == 0.0:
@@ -323,13 +325,13 @@ def noise_scalar(key: np.uint64, k: int, s1: float, s2: float) -> tuple[float, f
     return s1 * (rad * math.cos(a)), s2 * (rad * math.sin(a))
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def quantise(v: float, q: float) -> float:
     """q round(v / q) (round half to even); q = 0: v."""
     return q * np.rint(v / q) if q > 0.0 else v
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def actuate_scalar(u: float, on: bool, q: float, u_min: float, u_max: float) -> float:
     """The applied input of an actuation u: quantised, then saturated (``on`` False: u)."""
     if not on:
@@ -337,7 +339,7 @@ def actuate_scalar(u: float, on: bool, q: float, u_min: float, u_max: float) -> 
     return min(max(quantise(u, q), u_min), u_max)
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def draw_jitter(ec: np.ndarray, keys: np.ndarray, tj: np.ndarray, k: int) -> float:
     """Jitter j_k >= 0 (s) of actuation k."""
     if ec[EC_TJ] != 0.0:
@@ -345,7 +347,7 @@ def draw_jitter(ec: np.ndarray, keys: np.ndarray, tj: np.ndarray, k: int) -> flo
     return jitter_scalar(keys[0], k, ec[EC_JMAX])
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def draw_lost(ec: np.ndarray, off: int, tix: int, key: np.uint64, tl: np.ndarray, k: int, gst: np.ndarray,
               g: int) -> bool:
     """Is frame k lost? ``off``, ``tix``: EC_ML, EC_TML (measurements) or EC_AL, EC_TAL
@@ -360,7 +362,7 @@ def draw_lost(ec: np.ndarray, off: int, tix: int, key: np.uint64, tl: np.ndarray
     return lost
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def draw_noise(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int) -> tuple[float, float]:
     """Sensor noise (n1, n2) of sample k (state units)."""
     if ec[EC_TN] != 0.0:
@@ -368,7 +370,7 @@ def draw_noise(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int) -> tupl
     return noise_scalar(keys[3], k, ec[EC_SIGMA], ec[EC_SIGMA + 1])
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def sense(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int, x1: float, x2: float) -> tuple[float, float]:
     """The measurement the plant publishes at sample k: x_k + n_k, then quantised per state."""
     if ec[EC_SENSE] == 0.0:
@@ -377,7 +379,7 @@ def sense(ec: np.ndarray, keys: np.ndarray, tn: np.ndarray, k: int, x1: float, x
     return quantise(x1 + n1, ec[EC_SQ]), quantise(x2 + n2, ec[EC_SQ + 1])
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def actuate(ec: np.ndarray, u: float) -> float:
     """The input the plant applies for an actuation u: quantised, then saturated."""
     return actuate_scalar(u, ec[EC_SAT] != 0.0, ec[EC_UQ], ec[EC_UMIN], ec[EC_UMAX])

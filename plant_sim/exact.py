@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from controller.jit import loop_safe
 from controller.zoh import zoh_delayed
 from plant_sim.plant import Plant
 
@@ -56,7 +56,7 @@ def build_plant_coefficients(plant: Plant, h: float, tau: float) -> tuple[np.nda
     return pc, m
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def plant_step(pc: np.ndarray, x: np.ndarray, line: np.ndarray, k: int, m: int, u_k: float) -> None:
     """Push u_k into the delay line and advance ``x`` from t_k to t_k+1 (loop-safe).
 
@@ -86,7 +86,7 @@ def plant_step(pc: np.ndarray, x: np.ndarray, line: np.ndarray, k: int, m: int, 
     x[1] = pc[2] * x1 + pc[3] * x2 + pc[5] * u_old + pc[7] * u_new
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def applied_input(line: np.ndarray, k: int, m: int) -> float:
     """The input acting just before t_k (after sample k-1 was integrated)."""
     L = m + 2

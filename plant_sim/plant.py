@@ -9,7 +9,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from controller.jit import loop_safe
 
 __all__ = ["PlantError", "Plant", "plant_rhs"]
 
@@ -60,7 +61,7 @@ class Plant:
         return 1 if self.b > 0 else -1
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def plant_rhs(a0: float, a1: float, b: float, x1: float, x2: float, u: float, dx: np.ndarray) -> None:
     """Continuous right-hand side; writes (x1', x2') into ``dx`` (loop-safe)."""
     dx[0] = x2

@@ -13,7 +13,8 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from numba import njit
+
+from controller.jit import loop_safe
 
 __all__ = [
     "theta_star",
@@ -43,7 +44,7 @@ def tail_start(n_samples: int) -> int:
     return int(0.75 * n_samples)
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def lyapunov_value(
     P: np.ndarray, Ginv: np.ndarray, absb: float, ts: np.ndarray,
     e1: float, e2: float, th1: float, th2: float, thr: float,
@@ -60,7 +61,7 @@ def lyapunov_value(
     return ve + absb * vt
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _v_series(e, theta, ts, P, Ginv, absb, out):
     for k in range(e.shape[0]):
         out[k] = lyapunov_value(P, Ginv, absb, ts, e[k, 0], e[k, 1], theta[k, 0], theta[k, 1], theta[k, 2])
@@ -93,7 +94,7 @@ _SUMSQ, _NTAIL, _MAXDV, _SUMPOS, _VPREV, _V0, _DEP = range(7)
 ACC_SIZE = 7
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def acc_init(acc: np.ndarray) -> None:
     """Reset a metrics accumulator (length :data:`ACC_SIZE`)."""
     for i in range(ACC_SIZE):
@@ -101,7 +102,7 @@ def acc_init(acc: np.ndarray) -> None:
     acc[_MAXDV] = -np.inf
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def acc_sample(acc: np.ndarray, k: int, k_tail: int, e1: float, V: float, dep: float) -> None:
     """Fold sample k into the accumulator (loop-safe).
 
@@ -192,7 +193,7 @@ def acc_finish(acc: np.ndarray, theta_final, diverged: bool, steps: int, has_ref
     )
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _fold(acc, e, V, k_tail):
     acc_init(acc)
     for k in range(e.shape[0]):

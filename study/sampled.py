@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 
 from controller.command import command_value
+from controller.jit import loop_safe
 from controller.kernel import NCOEF, NSTATE, build_coefficients, kernel_hold, kernel_step
 from study.metrics import ACC_SIZE, Metrics, acc_finish, acc_init, acc_sample, lyapunov_value
 from study.system import System, design_from_config, n_samples
@@ -48,7 +49,7 @@ _NREC = len(REC_COLUMNS)
 RTAB_MAX_BYTES = 256 * 2**20
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _command_table(ck, cp, h, N, out):
     """out[k] = r(k h) for k = 0..N, by the very call the lane makes."""
     for k in range(N + 1):
@@ -56,7 +57,7 @@ def _command_table(ck, cp, h, N, out):
         out[k] = command_value(ck, cp, t)
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _run_lane(c, st, pc, x, line, m, ck, cp, rtab, use_tab, N, h, P, Ginv, absb, ts, xb, thb,
               eref, use_ref, acc, fin, rec, rec_on):
     """Run one lane; returns samples processed (N + 1 unless diverged) and a diverged flag.
@@ -114,7 +115,7 @@ def _run_lane(c, st, pc, x, line, m, ck, cp, rtab, use_tab, N, h, P, Ginv, absb,
 FX_COUNTERS = ("meas_lost", "act_lost", "stale")
 
 
-@njit(cache=True, nogil=True)
+@loop_safe
 def _run_lane_fx(c, st, apc, table, z, ring, aps, ev, tmp, m_lo, m_hi, ec, keys, gst, tj, tml, tal, tn,
                  ck, cp, rtab, use_tab, N, h, P, Ginv, absb, ts, xb, thb, eref, use_ref, acc, fin, cnt, rec,
                  rec_on):
