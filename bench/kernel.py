@@ -10,6 +10,10 @@
 * ``batch_effects``: the same lanes with every effect on (:data:`EFFECTS`), each lane its
   own seed, measured in the same run.
 * ``monte_carlo``: 1,000 seeds x 40 s at h = 1 ms, every effect on, wall time of the call.
+* ``effect_costs``: each effect of :data:`EFFECTS` alone (:data:`EFFECT_PARTS`), then all of them,
+  on a tenth of the batch lanes, interleaved with plain runs of the same lanes: config-steps per
+  second, and the nanoseconds each effect adds to a config-step on one core (the batch's two
+  threads count as two cores).
 * ``laws``: every adaptive law (:data:`controller.laws.LAWS`, parameters from
   configs/default.toml) against the plain law, single runs of ``--law-duration`` s and batches of
   a fifth of the lanes, interleaved law by law; the goal is a ratio of at least 0.85.
@@ -55,6 +59,53 @@ ROOT = Path(__file__).resolve().parent.parent
 EFFECTS = Effects(jitter_max=0.002, meas_loss=Loss(p=0.05), act_loss=Loss(p_gb=0.05, p_bg=0.3, loss_bad=0.7),
                   noise_sigma=(0.002, 0.004), sensor_quantum=(0.001, 0.001), u_quantum=0.01, u_min=-5.0, u_max=5.0,
                   d0=0.05, d1=0.1, w_d=2.5, phase=0.4, wa=30.0, za=0.7)
+
+
+#: :data:`EFFECTS` one effect at a time, for ``effect_costs``
+EFFECT_PARTS = {
+    "jitter": Effects(jitter_max=EFFECTS.jitter_max),
+    "meas_loss": Effects(meas_loss=EFFECTS.meas_loss),
+    "act_loss": Effects(act_loss=EFFECTS.act_loss),
+    "sensor_noise": Effects(noise_sigma=EFFECTS.noise_sigma),
+    "sensor_quantum": Effects(sensor_quantum=EFFECTS.sensor_quantum),
+    "actuator": Effects(u_quantum=EFFECTS.u_quantum, u_min=EFFECTS.u_min, u_max=EFFECTS.u_max),
+    "disturbance": Effects(d0=EFFECTS.d0, d1=EFFECTS.d1, w_d=EFFECTS.w_d, phase=EFFECTS.phase),
+    "actuator_dynamics": Effects(wa=EFFECTS.wa, za=EFFECTS.za),
+    "all": EFFECTS,
+}
+
+
+def effect_costs(s, lanes, duration: float, repeat: int) -> dict:
+    """Config-steps/s of ``lanes`` with each of :data:`EFFECT_PARTS` (each lane its own seed),
+    best of ``repeat``, each run beside a plain run of the same lanes; and ns added per
+    config-step per core against the plain runs' best."""
+    import dataclasses
+
+    cores = numba.get_num_threads()
+    variants = {"none": list(lanes)}
+    for name, fx in EFFECT_PARTS.items():
+        variants[name] = [dataclasses.replace(ln, effects=dataclasses.replace(fx, seed=i))
+                          for i, ln in enumerate(lanes)]
+    for ls in variants.values():
+        run_batch(s, ls[:8], duration=0.5)  # compile / load each lane kind
+    best = {k: 0.0 for k in variants}
+    for _ in range(repeat):
+        for name, ls in variants.items():
+            if name != "none":
+                best["none"] = max(best["none"], _rate(s, variants["none"], duration))
+                best[name] = max(best[name], _rate(s, ls, duration))
+    out = {}
+    for name, v in best.items():
+        out[name] = {"config_steps_per_s": v,
+                     "ns_per_config_step_core": cores / v * 1e9,
+                     "added_ns": cores / v * 1e9 - cores / best["none"] * 1e9}
+    return out
+
+
+def _rate(s, lanes, duration: float) -> float:
+    t0 = time.perf_counter()
+    res = run_batch(s, lanes, duration=duration)
+    return int(res.steps.sum()) / (time.perf_counter() - t0)
 
 
 def seed_baseline(sys_, n_steps: int) -> float:
@@ -200,6 +251,8 @@ def main() -> int:
         mres = run_batch(s, mc_lanes, duration=40.0)
         mt.append(time.perf_counter() - t0)
 
+    costs = effect_costs(s, lanes[:: 10], a.batch_duration, max(1, a.repeat // 2 + 1))
+
     out = {
         "single_steps_per_s": max(single),
         "single_steps_per_s_median": statistics.median(single),
@@ -222,6 +275,8 @@ def main() -> int:
         "monte_carlo_diverged": sum(m.diverged for m in mres.metrics),
         "laws": laws,
         "law_batch_lanes": len(law_lanes),
+        "effect_costs": costs,
+        "effect_cost_lanes": len(lanes[:: 10]),
         "threads": numba.get_num_threads(),
         "loadavg_1min": os.getloadavg()[0],
         "goals": {"single_steps_per_s": 5e5, "batch_config_steps_per_s": 5e7,
@@ -247,6 +302,11 @@ def main() -> int:
               f"{v['single_ratio_to_plain']:>14.3f}")
         print(f"{f'law {law}: batch {len(law_lanes)} lanes, ratio':<44}{v['batch_config_steps_per_s']:>14.4g}"
               f"{v['batch_ratio_to_plain']:>14.3f}")
+    print(f"each effect alone, {len(lanes[:: 10])} lanes x {a.batch_duration:g} s: config-steps/s, ns per "
+          "config-step per core, ns it adds")
+    for name, v in costs.items():
+        print(f"  {name:<42}{v['config_steps_per_s']:>14.4g}{v['ns_per_config_step_core']:>10.0f}"
+              f"{v['added_ns']:>10.0f}")
     print(f"threads {out['threads']} (Python threads over nogil lanes), load average {out['loadavg_1min']:.2f}, "
           f"{steps} config-steps, {div} lanes diverged")
     return 0

@@ -23,8 +23,10 @@ services' timeouts.
 
 ``--effects`` also runs every configuration with every effect on (:data:`EFFECTS_ON`: jitter,
 both losses, sensor noise and quantum, actuator quantum and saturation, a disturbance, actuator
-dynamics), interleaved with the plain runs, and reports the ratio of the medians. Steps per second
-count every sample, lost measurements included (the plant does not wait for those).
+dynamics) in pairs with the plain runs, in turn plain first and effects first, and reports the
+median of the pairs' ratios (this VM's speed drifts by more than the effects cost between
+minutes; a pair's two runs see the same minute). Steps per second count every sample, lost
+measurements included (the plant does not wait for those).
 """
 
 from __future__ import annotations
@@ -170,16 +172,19 @@ def main(argv=None) -> int:
             row[f"raw_{wait}_rtt_p99_us"] = statistics.median(r["rtt_p99_s"] for r in rts) * 1e6
         for wait in waits:
             runs, fx_runs = [], []
-            for _ in range(args.repeat):
+            for i in range(args.repeat):
+                if args.effects and i % 2:  # pairs in turn A B, B A: a drift falls on both alike
+                    fx_runs.append(lockstep_rate(tr, args.duration, wait=wait, effects=True))
                 runs.append(lockstep_rate(tr, args.duration, wait=wait))
-                if args.effects:
+                if args.effects and not i % 2:
                     fx_runs.append(lockstep_rate(tr, args.duration, wait=wait, effects=True))
             if fx_runs:
                 fx_rates = [r["steps_per_s"] for r in fx_runs]
+                pairs = [f["steps_per_s"] / p["steps_per_s"] for p, f in zip(runs, fx_runs)]
                 row[f"lockstep_{wait}_effects_steps_per_s"] = statistics.median(fx_rates)
                 row[f"lockstep_{wait}_effects_runs"] = [round(r, 1) for r in fx_rates]
-                row[f"ratio_{wait}_effects_to_plain"] = (statistics.median(fx_rates)
-                                                         / statistics.median(r["steps_per_s"] for r in runs))
+                row[f"ratio_{wait}_effects_to_plain_pairs"] = [round(r, 3) for r in pairs]
+                row[f"ratio_{wait}_effects_to_plain"] = statistics.median(pairs)
             rates = [r["steps_per_s"] for r in runs]
             med = sorted(runs, key=lambda r: r["steps_per_s"])[len(runs) // 2]
             row[f"lockstep_{wait}_steps_per_s"] = statistics.median(rates)
@@ -198,7 +203,7 @@ def main(argv=None) -> int:
               + " ".join(f"{r[f'lockstep_{w}_steps_per_s']:>22,.0f}" for w in waits)
               + f" {r['ratio_to_raw_spin']:>13.2f}")
     if args.effects:
-        print("\nevery effect on, interleaved with the runs above (median steps/s, ratio to plain)")
+        print("\nevery effect on, paired with the runs above (median steps/s, median of the pairs' ratios)")
         for tr, r in rows.items():
             print(f"{tr:<9} " + "  ".join(f"{w}: {r[f'lockstep_{w}_effects_steps_per_s']:,.0f} "
                                           f"({r[f'ratio_{w}_effects_to_plain']:.3f})" for w in waits))

@@ -35,7 +35,7 @@ from scipy.linalg import expm
 
 from controller.jit import loop_safe
 from controller.zoh import zoh, zoh_delayed
-from plant_sim.effects import EC_AL, EC_ML, EC_TAL, EC_TML, Effects, actuate, draw_jitter, draw_lost
+from plant_sim.effects import EC_AL, EC_ML, EC_TAL, EC_TML, Effects, actuate, draw_jitter, draw_lost, sense
 from plant_sim.exact import split_delay
 from plant_sim.plant import Plant
 
@@ -396,8 +396,6 @@ class EffectPlant:
 
     def measure(self, k: int) -> tuple[float, float]:
         """The measurement the plant publishes at sample k (noise, then quantum)."""
-        from plant_sim.effects import sense
-
         return sense(self.ec, self.keys, self.tn, k, self.z[0], self.z[1])
 
     def step(self, u_k: float) -> None:
