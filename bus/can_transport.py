@@ -34,6 +34,7 @@ subscribes to, so that the other traffic of a real bus never reaches it.
 
 from __future__ import annotations
 
+import select
 import socket
 import time
 
@@ -114,6 +115,9 @@ _SO_ATTACH_FILTER = 26
 #: header, then python-can's msgpack map (``pack_message``): its map byte, "timestamp" and a
 #: float64, "arbitration_id", the uint16 marker 0xcd, then the id (ids 256-65535, as ours).
 _UDP_ID_OFFSET = 8 + 1 + 10 + 9 + 15 + 1
+#: Largest udp_multicast datagram read [bytes]: python-can's own receive buffer (a CAN FD frame's
+#: msgpack map is under 200 bytes).
+_DGRAM_MAX = 4096
 
 
 class CanTransport(Transport):
@@ -148,6 +152,8 @@ class CanTransport(Transport):
         self._ids = frozenset(self._id_of[channel_index(c)] for c in self.subscribe)
         self._fd = not self.classic
         self._bus: can.BusABC | None = None
+        self._sock: socket.socket | None = None  # udp_multicast: the bus's socket, read directly
+        self._unpack = None
 
     def _open(self) -> None:
         kwargs = bus_kwargs(self.settings)
@@ -164,6 +170,16 @@ class CanTransport(Transport):
         self.widen_receive_buffer(_RCVBUF_BYTES)
         if self.settings.interface == "udp_multicast" and self._ids and self._ids != frozenset(self._id_of):
             self._attach_id_filter()
+        if self.settings.interface == "udp_multicast" and self._ids:
+            # Receive by reading the socket and unpacking python-can's msgpack map here: its
+            # recv selects, reads the kernel's timestamp, builds and validates a can.Message and
+            # logs, for every frame (most of a recorder's receive). A duplicate of the descriptor
+            # (the same socket; python-can keeps owning its own), read with MSG_DONTWAIT, so
+            # python-can's blocking sends are unchanged.
+            import msgpack
+
+            self._unpack = msgpack.unpackb
+            self._sock = socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM)
 
     def _attach_id_filter(self) -> None:
         """udp_multicast's counterpart of socketcan's CAN_RAW_FILTER: a classic BPF socket filter
@@ -224,6 +240,9 @@ class CanTransport(Transport):
             return dup.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
     def _close(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
@@ -240,6 +259,8 @@ class CanTransport(Transport):
             raise TransportError(f"CAN send on {channel.value} failed: {exc}") from exc
 
     def _recv(self, timeout: float) -> Received | None:
+        if self._sock is not None:
+            return self._recv_datagram(timeout)
         bus, ids, channel_of = self._bus, self._ids, self._channel_of
         deadline = time.monotonic() + timeout
         remaining = timeout
@@ -256,3 +277,42 @@ class CanTransport(Transport):
             # Not ours (e.g. our own frame): keep reading within the budget;
             # at 0 s left this still drains frames already queued.
             remaining = max(0.0, deadline - time.monotonic())
+
+    def _recv_datagram(self, timeout: float) -> Received | None:
+        """udp_multicast: the next frame of ours from the socket, waiting up to ``timeout`` [s].
+
+        A datagram is python-can's msgpack map of a message (``pack_message``); one that is not
+        raises TransportError, as python-can's own receive does. A frame of another id, an
+        extended id, or (classic endpoints) a CAN FD frame is skipped, as python-can and
+        :meth:`_recv` skip them.
+        """
+        sock, ids, channel_of, unpack = self._sock, self._ids, self._channel_of, self._unpack
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                data = sock.recv(_DGRAM_MAX, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                # nothing queued: wait for the socket within the budget (at 0 s, return)
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return None
+                try:
+                    select.select((sock,), (), (), left)
+                except OSError as exc:
+                    raise TransportError(f"CAN receive failed: waiting for the socket: {exc}") from exc
+                continue
+            except OSError as exc:
+                raise TransportError(f"CAN receive failed: {exc}") from exc
+            recv_ns = time.time_ns()
+            try:
+                m = unpack(data, raw=False)
+                cid, ext, payload = m["arbitration_id"], m["is_extended_id"], m["data"]
+                fd = m["is_fd"]
+            except Exception as exc:  # noqa: BLE001 - msgpack's errors, a non-map, a missing key
+                raise TransportError(f"CAN receive failed: a datagram of {len(data)} B on the group is not a "
+                                     f"python-can message ({type(exc).__name__}: {exc})") from exc
+            if cid in ids and not ext and (self._fd or not fd):
+                return Received(channel_of[cid], bytes(payload), recv_ns)
+            if timeout > 0.0 and time.monotonic() >= deadline:
+                return None  # a stream of frames not ours must not hold a wait past its budget
+            # (a poll, timeout 0, drains what is queued, as python-can's receive loop did)

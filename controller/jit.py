@@ -25,7 +25,18 @@ __all__ = ["loop_safe"]
 
 def loop_safe(fn=None, *, inline: bool = False):
     """Compile ``fn`` (a function that allocates nothing) for the loop: cached, releasing the
-    interpreter lock, without numba's runtime."""
+    interpreter lock, without numba's runtime.
+
+    Parameters
+    ----------
+    fn : function
+        The function (``@loop_safe``), or None (``@loop_safe(inline=True)``).
+    inline : bool
+        Also inline it into every compiled caller, at numba's level (``inline="always"``): for a
+        large function called once a sample with many array arguments, which LLVM would not
+        inline and whose call would pass every argument's fields on the stack. Python callers
+        call it as any other.
+    """
     if fn is None:
         return lambda f: loop_safe(f, inline=inline)
     return njit(cache=True, nogil=True, _nrt=False, inline="always" if inline else "never")(fn)

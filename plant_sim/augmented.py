@@ -107,8 +107,8 @@ def augment(plant: Plant, fx: Effects, x0) -> AugmentedPlant:
 def ring_slots(h: float, tau: float, jitter_max: float) -> tuple[int, int, int]:
     """(m_lo, m_hi, W): actuation j arrives in an interval j + m with m_lo <= m <= m_hi, and a
     ring of W >= m_hi + 2 slots holds every actuation that may still arrive. W is a power of
-    two, so that actuation j's slot is ``j & (W - 1)`` (an integer division per arrival
-    considered cost more than the rest of a jittered sample)."""
+    two, so that actuation j's slot is ``j & (W - 1)`` (an integer division for every
+    arrival considered was a large part of what jitter costs a batch lane)."""
     m_lo, _ = split_delay(tau, h)
     m_hi, _ = split_delay(tau + jitter_max, h)
     m_hi += 1  # the split of tau + j is computed per actuation; one spare for its rounding
