@@ -55,6 +55,7 @@ __all__ = [
     "pack_telemetry_into",
     "pack_end_into",
     "unpack_measurement",
+    "unpack_actuation",
     "run_tag_for",
 ]
 
@@ -108,6 +109,8 @@ _FLOAT_SLICE: dict[int, slice] = {
 
 _KIND_MEAS = int(Kind.MEASUREMENT)
 _MEAS_SIZE = MEASUREMENT_STRUCT.size
+_KIND_ACT = int(Kind.ACTUATION)
+_ACT_SIZE = ACTUATION_STRUCT.size
 _isfinite = math.isfinite
 
 
@@ -475,6 +478,31 @@ def unpack_measurement(data, run_tag: int | None) -> tuple[int, int, float, floa
     # Slow path: let the full validator raise the precise error.
     values = _validate(data, run_tag)
     raise UnknownKind(f"expected a MEASUREMENT frame, got {Kind(values[0]).name}")
+
+
+def unpack_actuation(data, run_tag: int | None) -> tuple[int, int, float, float, int, int]:
+    """Decode an ACTUATION frame to a plain tuple, for hot loops (:func:`unpack_measurement`'s
+    twin).
+
+    Returns
+    -------
+    tuple
+        ``(seq, send_ns, t, u, meas_recv_ns, step_ns)``; times in ns (``t`` in s).
+
+    Raises
+    ------
+    CodecError
+        Same checks and order as :func:`decode`; a valid frame of another
+        kind raises :class:`UnknownKind`.
+    """
+    if len(data) == _ACT_SIZE:
+        kind, version, tag, seq, send_ns, t, u, meas_recv_ns, step_ns = ACTUATION_STRUCT.unpack(data)
+        if (kind == _KIND_ACT and version == VERSION
+                and (run_tag is None or tag == run_tag)
+                and _isfinite(t) and _isfinite(u)):
+            return seq, send_ns, t, u, meas_recv_ns, step_ns
+    values = _validate(data, run_tag)
+    raise UnknownKind(f"expected an ACTUATION frame, got {Kind(values[0]).name}")
 
 
 def run_tag_for(run_id: str) -> int:

@@ -54,7 +54,9 @@ from bus.codec import (
     pack_actuation_into,
     pack_end_into,
     pack_telemetry_into,
+    unpack_measurement,
 )
+from bus.layout import KIND_MEAS, MEAS_SIZE
 from bus.errors import CodecError
 from bus.transport import Channel, Received, Transport
 from controller.command import Command, command_value
@@ -183,7 +185,6 @@ class ControllerService:
         self._act = bytearray(ACTUATION_STRUCT.size)
         self._tele = bytearray(TELEMETRY_STRUCT.size)
         self._end = bytearray(END_STRUCT.size)
-        self._st_prev = np.zeros(NSTATE)
         self._st_bad = np.zeros(NSTATE)
         self._stop = False
         self.reset()
@@ -239,8 +240,18 @@ class ControllerService:
         Never raises for any frame content: every bad frame is counted and
         dropped before it can touch the kernel state.
         """
+        data = rx.data
+        if rx.channel is Channel.MEAS and len(data) == MEAS_SIZE and data[0] == KIND_MEAS:
+            # a measurement, the frame of every sample: decoded to a tuple (the checks and the
+            # errors of decode, without building a Measurement)
+            try:
+                seq, send_ns, t, x1, x2, _ = unpack_measurement(data, self.run_tag)
+            except CodecError as exc:
+                self.counters.add(exc.kind_name)
+                return False
+            return self._measurement(rx, seq, send_ns, t, x1, x2)
         try:
-            msg = decode(rx.data, self.run_tag)
+            msg = decode(data, self.run_tag)
         except CodecError as exc:
             self.counters.add(exc.kind_name)
             return False
@@ -271,23 +282,25 @@ class ControllerService:
         if type(msg) is not Measurement or rx.channel is not Channel.MEAS:
             self.counters.add("wrong_channel")
             return False
-        k = msg.seq
+        return self._measurement(rx, msg.seq, msg.send_ns, msg.t, msg.x1, msg.x2)
+
+    def _measurement(self, rx: Received, k: int, meas_send_ns: int, t_msg: float, x1: float, x2: float) -> bool:
+        """Measurement k (its send time, t, x1, x2) has arrived: answer it, hold over a gap,
+        answer a retransmission again, or count it; True when the run is over (divergence)."""
         k_next = self.k_next
         if k > k_next and self.accept_gaps and k <= self.N:
             # measurements k_next..k-1 were lost on the way (the plant, the time master, has
             # moved on): no update for them, the model advances, nothing is sent (DESIGN, effects)
-            if msg.t != k * self.h:
+            if t_msg != k * self.h:
                 self.counters.add("inconsistent")
                 return False
             self._hold(k_next, k)
             k_next = k
         if k == k_next and k <= self.N:
             t = k * self.h
-            if msg.t != t:
+            if t_msg != t:
                 self.counters.add("inconsistent")
                 return False
-            x1 = msg.x1
-            x2 = msg.x2
             xb = self.x_bound
             if not (abs(x1) <= xb and abs(x2) <= xb):
                 self.counters.add("out_of_range")
@@ -306,41 +319,42 @@ class ControllerService:
                 self.xm[i, 0], self.xm[i, 1] = bad[0], bad[1]
                 self.theta[i, 0], self.theta[i, 1], self.theta[i, 2] = bad[2], bad[3], bad[4]
                 return self._diverged(k, "the adaptive gains overflowed to a non-finite value")
-            self.xm[i, 0] = st[0]
-            self.xm[i, 1] = st[1]
-            self.theta[i, 0] = st[2]
-            self.theta[i, 1] = st[3]
-            self.theta[i, 2] = st[4]
+            # sample k's reference state and gains, before the update: logged, sent as its
+            # telemetry, and put back should the update overflow (one read of the state)
+            xm1, xm2, th1, th2, thr = prev = st.tolist()
+            self.xm[i, 0] = xm1
+            self.xm[i, 1] = xm2
+            self.theta[i, 0] = th1
+            self.theta[i, 1] = th2
+            self.theta[i, 2] = thr
             thb = self.theta_bound
-            if not (abs(st[2]) <= thb and abs(st[3]) <= thb and abs(st[4]) <= thb):
+            if not (abs(th1) <= thb and abs(th2) <= thb and abs(thr) <= thb):
                 return self._diverged(k, f"|theta| = {float(np.max(np.abs(st[2:5]))):.6g} passed "
                                          f"limits.theta_bound = {thb:g}")
-            self._st_prev[:] = st
             t0 = time.perf_counter_ns()
             u = kernel_step(self.kernel.coef, st, x1, x2, r)
             dt_ns = time.perf_counter_ns() - t0
             if not _isfinite(u):
-                st[:] = self._st_prev  # keep the last finite state; never publish an overflow
+                st[:] = prev  # keep the last finite state; never publish an overflow
                 return self._diverged(k, "the control u overflowed to a non-finite value")
             if not (_isfinite(st[0]) and _isfinite(st[1]) and _isfinite(st[2]) and _isfinite(st[3])
                     and _isfinite(st[4])):
                 # u_k (from the gains before the update) is fine and goes out; the overflowed update
                 # is kept aside and the run stops at sample k + 1, as the sampled runner does
                 self._st_bad[:] = st
-                st[:] = self._st_prev
+                st[:] = prev
                 self._overflow_at = k + 1
             tr = self.transport
             self.u[i] = u
             self.step_ns[i] = dt_ns
-            self.meas_send_ns[i] = msg.send_ns
+            self.meas_send_ns[i] = meas_send_ns
             self.meas_recv_ns[i] = rx.recv_ns
             send_ns = time.time_ns()
             self.act_send_ns[i] = send_ns
             pack_actuation_into(self._act, 0, self.run_tag, k, send_ns, t, u, rx.recv_ns, dt_ns)
             self._answered = True
             tr.send(Channel.ACT, self._act)
-            pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, self.xm[i, 0], self.xm[i, 1],
-                                self.theta[i, 0], self.theta[i, 1], self.theta[i, 2])
+            pack_telemetry_into(self._tele, 0, self.run_tag, k, send_ns, r, xm1, xm2, th1, th2, thr)
             tr.send(Channel.TELE, self._tele)
             self.k_next = k + 1
         elif k == k_next - 1:

@@ -36,8 +36,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus.codec import END_STRUCT, MEASUREMENT_STRUCT, Actuation, End, decode, pack_end_into, pack_measurement_into
+from bus.codec import (END_STRUCT, MEASUREMENT_STRUCT, Actuation, End, decode, pack_end_into, pack_measurement_into,
+                       unpack_actuation)
 from bus.errors import CodecError
+from bus.layout import ACT_SIZE, KIND_ACT
 from bus.transport import Channel, Transport
 from controller.ring import unroll
 from plant_sim.exact import ExactPlant  # or plant_sim.augmented.EffectPlant: the same interface
@@ -163,8 +165,18 @@ class PlantService:
 
     def _classify(self, rx, k: int):
         """u_k if ``rx`` is actuation k; else count why not. Returns (u or None, END status or None)."""
+        data = rx.data
+        if rx.channel is Channel.ACT and len(data) == ACT_SIZE and data[0] == KIND_ACT:
+            # an actuation, the frame of every sample: decoded to a tuple (the checks and the
+            # errors of decode, without building an Actuation)
+            try:
+                seq, _, t, u, _, _ = unpack_actuation(data, self.run_tag)
+            except CodecError as exc:
+                self._count(exc.kind_name)
+                return None, None
+            return self._actuation(k, seq, t, u), None
         try:
-            msg = decode(rx.data, self.run_tag)
+            msg = decode(data, self.run_tag)
         except CodecError as exc:
             self._count(exc.kind_name)
             return None, None
@@ -179,16 +191,20 @@ class PlantService:
         if type(msg) is not Actuation or rx.channel is not Channel.ACT:
             self._count("wrong_channel")
             return None, None
-        if msg.seq == k:
-            if msg.t != k * self.h:
+        return self._actuation(k, msg.seq, msg.t, msg.u), None
+
+    def _actuation(self, k: int, seq: int, t: float, u: float):
+        """u if actuation ``seq`` (for plant time ``t``) answers sample k; else count why not, None."""
+        if seq == k:
+            if t != k * self.h:
                 self._count("inconsistent")
-                return None, None
-            return msg.u, None
-        if msg.seq < k:
-            self._count("duplicate" if msg.seq == self._last_act else "stale")
+                return None
+            return u
+        if seq < k:
+            self._count("duplicate" if seq == self._last_act else "stale")
         else:
             self._count("out_of_order")
-        return None, None
+        return None
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel the loop calls, before the run is

@@ -218,6 +218,28 @@ def test_unpack_measurement_fast_path_and_errors():
         codec.unpack_measurement(_frame(Kind.END), TAG)
 
 
+def test_unpack_actuation_fast_path_and_errors():
+    a = SAMPLES[1]
+    assert type(a).__name__ == "Actuation"
+    data = codec.encode(a)
+    assert codec.unpack_actuation(data, TAG) == (a.seq, a.send_ns, a.t, a.u, a.meas_recv_ns, a.step_ns)
+    assert codec.unpack_actuation(data, None)[0] == a.seq
+    with pytest.raises(ForeignRun):
+        codec.unpack_actuation(data, TAG ^ 1)
+    with pytest.raises(BadLength):
+        codec.unpack_actuation(data[:20], TAG)
+    with pytest.raises(BadVersion):
+        codec.unpack_actuation(_frame(Kind.ACTUATION, version=3), TAG)
+    bad = bytearray(data)
+    struct.pack_into("<d", bad, 24, math.nan)  # u
+    with pytest.raises(NonFinite):
+        codec.unpack_actuation(bad, TAG)
+    with pytest.raises(UnknownKind):  # a valid measurement has an actuation's length
+        codec.unpack_actuation(_frame(Kind.MEASUREMENT), TAG)
+    with pytest.raises(UnknownKind):
+        codec.unpack_actuation(_frame(Kind.END), TAG)
+
+
 def test_run_tag_for_is_stable_and_nonzero():
     assert codec.run_tag_for("run-1") == codec.run_tag_for("run-1")
     for fmt in ("run-{}", "sweep-{:04d}", "r{:06d}"):
@@ -311,7 +333,8 @@ def test_decode_never_raises_anything_but_codec_errors(data):
         else:
             # Whatever decodes re-encodes to the same bytes: no garbage gets through.
             assert codec.encode(msg) == data
-        try:
-            codec.unpack_measurement(data, tag)
-        except CodecError:
-            pass
+        for unpack in (codec.unpack_measurement, codec.unpack_actuation):
+            try:
+                unpack(data, tag)
+            except CodecError:
+                pass
