@@ -882,3 +882,66 @@ def test_a_udp_multicast_endpoint_drops_other_ids_in_the_kernel():
             if m is not None:
                 ids.append(m.arbitration_id)
     assert ids == [0x110, 0x120, 0x130, 0x140], ids  # every id reaches a recorder
+
+
+def _send_raw(s: CanSettings, datagram: bytes, n: int = 1) -> None:
+    """Send ``datagram`` ``n`` times to the run's group, as another program on the host might."""
+    import socket
+
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as raw:
+        raw.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)
+        for _ in range(n):
+            raw.sendto(datagram, (s.channel, s.port))
+
+
+def test_a_udp_multicast_endpoint_reads_frames_itself_and_names_a_datagram_that_is_not_one():
+    """Endpoints read their socket and unpack python-can's map themselves: the frame, its channel
+    and a receive time come through as python-can would give them; a datagram on the group that is
+    not a python-can message stops the receive with a TransportError that says what it was."""
+    s = CanSettings(port=free_udp_port())
+    with open_transport(s, _run_id(), frozenset(Channel)) as rx, open_transport(s, _run_id(), frozenset()) as tx:
+        frame = bytes(range(48))
+        t0 = time.time_ns()
+        tx.send(Channel.TELE, frame)
+        got = rx.recv(5.0)
+        assert got is not None and got.channel is Channel.TELE and got.data == frame
+        assert t0 <= got.recv_ns <= time.time_ns()
+        _send_raw(s, b"\x00not msgpack of a message")
+        with pytest.raises(TransportError, match="not a python-can message"):
+            rx.recv(5.0)
+        assert rx.recv(0.0) is None  # nothing else was queued; a poll returns at once
+
+
+def test_a_udp_multicast_wait_ends_on_time_while_frames_of_other_ids_stream_in():
+    """An endpoint that takes every channel has no socket filter, so frames of a foreign id reach
+    it and are skipped in Python; a stream of them must not hold a wait past its timeout, and a
+    poll (timeout 0) still drains them and returns None. The bound is the wait's own timeout plus
+    the time one skipped frame takes, measured here as the time to drain the stream."""
+    import can
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    s = CanSettings(port=free_udp_port())
+    foreign = pack_message(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))
+    stop = threading.Event()
+
+    def stream() -> None:
+        while not stop.is_set():
+            _send_raw(s, foreign, 50)
+            time.sleep(0.001)
+
+    with open_transport(s, _run_id(), frozenset(Channel)) as rx:
+        sender = threading.Thread(target=stream, daemon=True)
+        sender.start()
+        try:
+            time.sleep(0.1)
+            t0 = time.monotonic()
+            assert rx.recv(0.0) is None  # a poll drains what is queued: all of it foreign
+            drain_s = time.monotonic() - t0
+            timeout = 0.3
+            t0 = time.monotonic()
+            assert rx.recv(timeout) is None
+            waited = time.monotonic() - t0
+        finally:
+            stop.set()
+            sender.join(5.0)
+    assert timeout <= waited <= timeout + drain_s + 1.0, (waited, drain_s)
