@@ -222,7 +222,10 @@ def test_a_frozen_recorder_costs_the_loop_no_period_and_the_log_names_what_it_mi
 
     from bus.zenoh_transport import BLOCK_CLOSE_US
 
-    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=6.0)
+    # 8 s: the freeze starts 1.6 s after the log first holds frames, and on a loaded machine the
+    # recorder's writer (SCHED_IDLE while it keeps up, and it may lag a second before it leaves
+    # that class) writes them late; the run must still have a second left after the freeze
+    cfg = with_overrides(seed_cfg, transport="zenoh", mode="realtime", duration=8.0)
     z = dataclasses.replace(cfg.transport.zenoh, extra_json5=(("transport/link/tx/queue/size/data", "1"),))
     cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, timeout_periods=3000),
                               transport=dataclasses.replace(cfg.transport, zenoh=z))
@@ -263,7 +266,8 @@ def test_a_frozen_recorder_costs_the_loop_no_period_and_the_log_names_what_it_mi
     for ch in ("meas", "act", "tele"):
         assert rec["log_missing_count"][ch] <= span / h + 100, (ch, rec["log_missing_count"], span)
     # the link survived: the log resumes after the freeze's gap, a second or more before the end
-    # (of the 2.5 s the run has left); a one-batch queue may drop a few more frames under load
+    # (of the nearly 4 s the run has left after a freeze on time); a one-batch queue may drop a few more
+    # frames under load
     gaps = rec["log_missing"]["meas"]
     last = rec["log_received"]["meas"] + rec["log_missing_count"]["meas"] - 1
     freeze_gap = max(gaps, key=lambda g: g[1] - g[0])
