@@ -77,28 +77,32 @@ EFFECT_PARTS = {
 
 def effect_costs(s, lanes, duration: float, repeat: int) -> dict:
     """Config-steps/s of ``lanes`` with each of :data:`EFFECT_PARTS` (each lane its own seed),
-    best of ``repeat``, each run beside a plain run of the same lanes; and ns added per
-    config-step per core against the plain runs' best."""
+    best of ``repeat``, each run beside a plain run of the same lanes; and the ns each adds per
+    config-step per core against the best of the plain runs beside it ("none": the best plain run
+    of all). Lanes must be enough for every thread (``study.sampled.SERIAL_MAX_SAMPLES``), or the
+    batch runs on one."""
     import dataclasses
 
-    cores = numba.get_num_threads()
-    variants = {"none": list(lanes)}
-    for name, fx in EFFECT_PARTS.items():
-        variants[name] = [dataclasses.replace(ln, effects=dataclasses.replace(fx, seed=i))
-                          for i, ln in enumerate(lanes)]
+    from study.sampled import SERIAL_MAX_SAMPLES
+    from study.system import n_samples
+
+    cores = numba.get_num_threads() if len(lanes) * (n_samples(duration, lanes[0].h) + 1) >= SERIAL_MAX_SAMPLES else 1
+    variants = {name: [dataclasses.replace(ln, effects=dataclasses.replace(fx, seed=i)) for i, ln in enumerate(lanes)]
+                for name, fx in EFFECT_PARTS.items()}
+    run_batch(s, list(lanes)[:8], duration=0.5)  # compile / load each lane kind
     for ls in variants.values():
-        run_batch(s, ls[:8], duration=0.5)  # compile / load each lane kind
+        run_batch(s, ls[:8], duration=0.5)
     best = {k: 0.0 for k in variants}
+    beside = {k: 0.0 for k in variants}  # the best plain run beside each effect's runs
     for _ in range(repeat):
         for name, ls in variants.items():
-            if name != "none":
-                best["none"] = max(best["none"], _rate(s, variants["none"], duration))
-                best[name] = max(best[name], _rate(s, ls, duration))
-    out = {}
+            beside[name] = max(beside[name], _rate(s, lanes, duration))
+            best[name] = max(best[name], _rate(s, ls, duration))
+    ns = lambda v: cores / v * 1e9  # noqa: E731 - per config-step, per core
+    plain = max(beside.values())
+    out = {"none": {"config_steps_per_s": plain, "ns_per_config_step_core": ns(plain), "added_ns": 0.0}}
     for name, v in best.items():
-        out[name] = {"config_steps_per_s": v,
-                     "ns_per_config_step_core": cores / v * 1e9,
-                     "added_ns": cores / v * 1e9 - cores / best["none"] * 1e9}
+        out[name] = {"config_steps_per_s": v, "ns_per_config_step_core": ns(v), "added_ns": ns(v) - ns(beside[name])}
     return out
 
 

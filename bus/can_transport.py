@@ -34,6 +34,7 @@ subscribes to, so that the other traffic of a real bus never reaches it.
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -153,6 +154,7 @@ class CanTransport(Transport):
         self._fd = not self.classic
         self._bus: can.BusABC | None = None
         self._sock: socket.socket | None = None  # udp_multicast: the bus's socket, read directly
+        self._poll = None
         self._unpack = None
 
     def _open(self) -> None:
@@ -180,6 +182,8 @@ class CanTransport(Transport):
 
             self._unpack = msgpack.unpackb
             self._sock = socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM)
+            self._poll = select.poll()
+            self._poll.register(self._sock, select.POLLIN)
 
     def _attach_id_filter(self) -> None:
         """udp_multicast's counterpart of socketcan's CAN_RAW_FILTER: a classic BPF socket filter
@@ -240,7 +244,7 @@ class CanTransport(Transport):
             return dup.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
     def _close(self) -> None:
-        sock, self._sock = self._sock, None
+        sock, self._sock, self._poll = self._sock, None, None
         if sock is not None:
             sock.close()
         bus, self._bus = self._bus, None
@@ -281,10 +285,11 @@ class CanTransport(Transport):
     def _recv_datagram(self, timeout: float) -> Received | None:
         """udp_multicast: the next frame of ours from the socket, waiting up to ``timeout`` [s].
 
-        A datagram is python-can's msgpack map of a message (``pack_message``); one that is not
-        raises TransportError, as python-can's own receive does. A frame of another id, an
-        extended id, or (classic endpoints) a CAN FD frame is skipped, as python-can and
-        :meth:`_recv` skip them.
+        A datagram is python-can's msgpack map of a message (``pack_message``); one that is not,
+        or whose id or data are not a CAN id and bytes, raises TransportError, as python-can's own
+        receive does. A frame of another id or an extended id is skipped, as :meth:`_recv` skips
+        it. None means nothing of ours is queued: past the deadline the socket is still drained
+        of what it holds, as python-can's receive loop drained it.
         """
         sock, ids, channel_of, unpack = self._sock, self._ids, self._channel_of, self._unpack
         deadline = time.monotonic() + timeout
@@ -297,7 +302,7 @@ class CanTransport(Transport):
                 if left <= 0.0:
                     return None
                 try:
-                    select.select((sock,), (), (), left)
+                    self._poll.poll(math.ceil(left * 1e3))  # ms; poll, not select: any descriptor number
                 except OSError as exc:
                     raise TransportError(f"CAN receive failed: waiting for the socket: {exc}") from exc
                 continue
@@ -306,13 +311,16 @@ class CanTransport(Transport):
             recv_ns = time.time_ns()
             try:
                 m = unpack(data, raw=False)
-                cid, ext, payload = m["arbitration_id"], m["is_extended_id"], m["data"]
-                fd = m["is_fd"]
-            except Exception as exc:  # noqa: BLE001 - msgpack's errors, a non-map, a missing key
+                # python-can's defaults for a key its map leaves out
+                cid, ext = m["arbitration_id"], m.get("is_extended_id", True)
+                if type(cid) is not int:
+                    raise TypeError(f"arbitration_id {cid!r}")
+                if cid in ids and not ext:
+                    payload = m["data"]
+                    if type(payload) is not bytes:  # msgpack's bin type, as python-can packs data
+                        raise TypeError(f"data of type {type(payload).__name__}")
+                    return Received(channel_of[cid], payload, recv_ns)
+            except Exception as exc:  # noqa: BLE001 - msgpack's errors, a non-map, a missing key, bad types
                 raise TransportError(f"CAN receive failed: a datagram of {len(data)} B on the group is not a "
                                      f"python-can message ({type(exc).__name__}: {exc})") from exc
-            if cid in ids and not ext and (self._fd or not fd):
-                return Received(channel_of[cid], bytes(payload), recv_ns)
-            if timeout > 0.0 and time.monotonic() >= deadline:
-                return None  # a stream of frames not ours must not hold a wait past its budget
-            # (a poll, timeout 0, drains what is queued, as python-can's receive loop did)
+

@@ -906,17 +906,23 @@ def test_a_udp_multicast_endpoint_reads_frames_itself_and_names_a_datagram_that_
         got = rx.recv(5.0)
         assert got is not None and got.channel is Channel.TELE and got.data == frame
         assert t0 <= got.recv_ns <= time.time_ns()
-        _send_raw(s, b"\x00not msgpack of a message")
-        with pytest.raises(TransportError, match="not a python-can message"):
-            rx.recv(5.0)
+        import msgpack
+
+        for bad in (b"\x00not msgpack of a message",
+                    msgpack.packb({"arbitration_id": [0x130], "is_extended_id": False, "data": b""}),
+                    msgpack.packb({"arbitration_id": 0x130, "is_extended_id": False, "data": None})):
+            _send_raw(s, bad)
+            with pytest.raises(TransportError, match="not a python-can message"):
+                rx.recv(5.0)
         assert rx.recv(0.0) is None  # nothing else was queued; a poll returns at once
 
 
 def test_a_udp_multicast_wait_ends_on_time_while_frames_of_other_ids_stream_in():
     """An endpoint that takes every channel has no socket filter, so frames of a foreign id reach
-    it and are skipped in Python; a stream of them must not hold a wait past its timeout, and a
-    poll (timeout 0) still drains them and returns None. The bound is the wait's own timeout plus
-    the time one skipped frame takes, measured here as the time to drain the stream."""
+    it and are skipped in Python; a stream of them must not hold a wait long past its timeout (at
+    the deadline the socket is drained of what it holds, and None then means nothing of ours is
+    queued), and a poll (timeout 0) drains them and returns None. The bound is the wait's own
+    timeout plus the time a drain of the stream takes, measured here."""
     import can
     from can.interfaces.udp_multicast.utils import pack_message
 
