@@ -196,48 +196,33 @@ def test_kind_names():
                                                     ForeignRun))
 
 
-def test_unpack_measurement_fast_path_and_errors():
-    m = SAMPLES[0]
+@pytest.mark.parametrize("unpack, kind, other, fields, bad_at, bad_value", [
+    (codec.unpack_measurement, Kind.MEASUREMENT, Kind.ACTUATION, ("seq", "send_ns", "t", "x1", "x2", "u_applied"),
+     40, math.inf),
+    # a valid measurement has an actuation's length: still not an actuation
+    (codec.unpack_actuation, Kind.ACTUATION, Kind.MEASUREMENT, ("seq", "send_ns", "t", "u", "meas_recv_ns", "step_ns"),
+     24, math.nan),  # u
+])
+def test_unpack_fast_path_and_errors(unpack, kind, other, fields, bad_at, bad_value):
+    m = next(s for s in SAMPLES if codec._KIND_OF[type(s)] is kind)
     data = codec.encode(m)
-    assert codec.unpack_measurement(data, TAG) == (m.seq, m.send_ns, m.t, m.x1, m.x2, m.u_applied)
-    assert codec.unpack_measurement(data, None)[0] == m.seq
+    assert unpack(data, TAG) == tuple(getattr(m, f) for f in fields)
+    assert unpack(data, None)[0] == m.seq
     with pytest.raises(ForeignRun):
-        codec.unpack_measurement(data, TAG ^ 1)
+        unpack(data, TAG ^ 1)
     with pytest.raises(BadLength):
-        codec.unpack_measurement(data[:20], TAG)
+        unpack(data[:20], TAG)
     with pytest.raises(BadVersion):
-        codec.unpack_measurement(_frame(version=3), TAG)
+        unpack(_frame(kind, version=3), TAG)
     bad = bytearray(data)
-    struct.pack_into("<d", bad, 40, math.inf)
+    struct.pack_into("<d", bad, bad_at, bad_value)
     with pytest.raises(NonFinite):
-        codec.unpack_measurement(bad, TAG)
-    # A valid frame of another kind is not a measurement.
+        unpack(bad, TAG)
+    # A valid frame of another kind is not this kind.
     with pytest.raises(UnknownKind):
-        codec.unpack_measurement(_frame(Kind.ACTUATION), TAG)
+        unpack(_frame(other), TAG)
     with pytest.raises(UnknownKind):
-        codec.unpack_measurement(_frame(Kind.END), TAG)
-
-
-def test_unpack_actuation_fast_path_and_errors():
-    a = SAMPLES[1]
-    assert type(a).__name__ == "Actuation"
-    data = codec.encode(a)
-    assert codec.unpack_actuation(data, TAG) == (a.seq, a.send_ns, a.t, a.u, a.meas_recv_ns, a.step_ns)
-    assert codec.unpack_actuation(data, None)[0] == a.seq
-    with pytest.raises(ForeignRun):
-        codec.unpack_actuation(data, TAG ^ 1)
-    with pytest.raises(BadLength):
-        codec.unpack_actuation(data[:20], TAG)
-    with pytest.raises(BadVersion):
-        codec.unpack_actuation(_frame(Kind.ACTUATION, version=3), TAG)
-    bad = bytearray(data)
-    struct.pack_into("<d", bad, 24, math.nan)  # u
-    with pytest.raises(NonFinite):
-        codec.unpack_actuation(bad, TAG)
-    with pytest.raises(UnknownKind):  # a valid measurement has an actuation's length
-        codec.unpack_actuation(_frame(Kind.MEASUREMENT), TAG)
-    with pytest.raises(UnknownKind):
-        codec.unpack_actuation(_frame(Kind.END), TAG)
+        unpack(_frame(Kind.END), TAG)
 
 
 def test_run_tag_for_is_stable_and_nonzero():
