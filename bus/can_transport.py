@@ -170,8 +170,6 @@ class CanTransport(Transport):
                 f"cannot open CAN bus {kwargs['interface']}:{kwargs['channel']}: {exc}"
             ) from exc
         self.widen_receive_buffer(_RCVBUF_BYTES)
-        if self.settings.interface == "udp_multicast" and self._ids and self._ids != frozenset(self._id_of):
-            self._attach_id_filter()
         if self.settings.interface == "udp_multicast" and self._ids:
             # Receive by reading the socket and unpacking python-can's msgpack map here: its
             # recv selects, reads the kernel's timestamp, builds and validates a can.Message and
@@ -184,6 +182,8 @@ class CanTransport(Transport):
             self._sock = socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM)
             self._poll = select.poll()
             self._poll.register(self._sock, select.POLLIN)
+            if self._ids != frozenset(self._id_of):
+                self._attach_id_filter()
 
     def _attach_id_filter(self) -> None:
         """udp_multicast's counterpart of socketcan's CAN_RAW_FILTER: a classic BPF socket filter
@@ -203,10 +203,9 @@ class CanTransport(Transport):
         prog += [(0x15, n - j, 0, i) for j, i in enumerate(ids)]  # one of ours: to the accept
         prog += [(0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]      # drop; accept (whole datagram)
         code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in prog))
-        try:
-            with socket.fromfd(self._bus.fileno(), socket.AF_INET6, socket.SOCK_DGRAM) as dup:
-                dup.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
-                               struct.pack("HP", len(prog), ctypes.addressof(code)))  # sock_fprog
+        try:  # on the endpoint's duplicate of the socket (a filter belongs to the socket)
+            self._sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
+                                  struct.pack("HP", len(prog), ctypes.addressof(code)))  # sock_fprog
         except OSError:
             pass  # no socket filters here: _recv drops those frames in Python, as without it
 

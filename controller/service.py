@@ -56,8 +56,8 @@ from bus.codec import (
     pack_telemetry_into,
     unpack_measurement,
 )
-from bus.layout import KIND_MEAS, MEAS_SIZE
 from bus.errors import CodecError
+from bus.layout import KIND_MEAS, MEAS_SIZE
 from bus.transport import Channel, Received, Transport
 from controller.command import Command, command_value
 from controller.kernel import NSTATE, DirectSTR, kernel_hold, kernel_step
